@@ -28,7 +28,6 @@ Numerical choices (the algorithm is otherwise exact):
 
 import math
 
-import numpy as np
 import torch
 from scipy.special import erfi
 
@@ -59,13 +58,15 @@ class TRAC(torch.optim.Optimizer):
             raise ValueError(f"betas must be a non-empty sequence in [0, 1), got {betas}")
         if not eps > 0.0:
             raise ValueError(f"eps must be positive, got {eps}")
-        self.betas = np.asarray(betas, dtype=np.float64)
-        self._betas_squared = self.betas * self.betas
+        # The tuners are a handful of float64 scalars: plain Python floats cost fewer library calls
+        # per step than numpy arrays, which matters once training has evicted numpy from the caches.
+        self.betas = tuple(float(b) for b in betas)
+        self._betas_squared = tuple(b * b for b in self.betas)
         self.eps = float(eps)
         # Step 3's constant: a tuner's first output is exactly eps in magnitude.
         self._tuner_gain = self.eps / float(erfi(1.0 / math.sqrt(2.0)))
-        self._v = np.zeros_like(self.betas)
-        self._sigma = np.zeros_like(self.betas)
+        self._v = [0.0] * len(self.betas)
+        self._sigma = [0.0] * len(self.betas)
         self._scale = 0.0
         super().__init__([p for g in base.param_groups for p in g["params"]], base.defaults)
         self.base = base
@@ -134,16 +135,16 @@ class TRAC(torch.optim.Optimizer):
 
     def _update_tuners(self, h):
         h = min(max(h, -MAX_ABS_H), MAX_ABS_H)
-        # Step 3: v_j <- beta_j^2 v_j + h^2,  sigma_j <- beta_j sigma_j - h.
-        self._v *= self._betas_squared
-        self._v += h * h
-        self._sigma *= self.betas
-        self._sigma -= h
-        # Step 3: s_j = (eps / erfi(1/sqrt 2)) erfi(sigma_j / (sqrt(2 v_j) + eps)), argument clipped.
-        arg = self._sigma / (np.sqrt(2.0 * self._v) + self.eps)
-        np.clip(arg, -MAX_ERFI_ARG, MAX_ERFI_ARG, out=arg)
+        total = 0.0
+        for j, (beta, beta_squared) in enumerate(zip(self.betas, self._betas_squared)):
+            # Step 3: v_j <- beta_j^2 v_j + h^2,  sigma_j <- beta_j sigma_j - h.
+            self._v[j] = beta_squared * self._v[j] + h * h
+            self._sigma[j] = beta * self._sigma[j] - h
+            # Step 3: s_j = (eps / erfi(1/sqrt 2)) erfi(sigma_j / (sqrt(2 v_j) + eps)), argument clipped.
+            arg = self._sigma[j] / (math.sqrt(2.0 * self._v[j]) + self.eps)
+            total += erfi(min(max(arg, -MAX_ERFI_ARG), MAX_ERFI_ARG))
         # Step 4: S_{t+1} = sum_j s_j.
-        self._scale = self._tuner_gain * float(erfi(arg).sum())
+        self._scale = self._tuner_gain * float(total)
 
     def _views(self, name):
         """One kind of per-parameter view (ref_views, base_views), across all blocks in order."""
@@ -155,18 +156,18 @@ class TRAC(torch.optim.Optimizer):
             "base": self.base.state_dict(),
             "reference": [view.clone() for view in self._views("ref_views")],
             "base_iterate": [view.clone() for view in self._views("base_views")],
-            "v": torch.from_numpy(self._v.copy()),
-            "sigma": torch.from_numpy(self._sigma.copy()),
+            "v": torch.tensor(self._v, dtype=torch.float64),
+            "sigma": torch.tensor(self._sigma, dtype=torch.float64),
             "scale": self._scale,
-            "betas": self.betas.tolist(),
+            "betas": list(self.betas),
             "eps": self.eps,
         }
 
     def load_state_dict(self, state_dict):
-        if list(state_dict["betas"]) != self.betas.tolist() or state_dict["eps"] != self.eps:
+        if list(state_dict["betas"]) != list(self.betas) or state_dict["eps"] != self.eps:
             raise ValueError(
                 f"TRAC state has betas={state_dict['betas']}, eps={state_dict['eps']}; "
-                f"this TRAC has betas={self.betas.tolist()}, eps={self.eps}"
+                f"this TRAC has betas={list(self.betas)}, eps={self.eps}"
             )
         ref_views, base_views = self._views("ref_views"), self._views("base_views")
         if len(state_dict["reference"]) != len(ref_views):
@@ -179,12 +180,12 @@ class TRAC(torch.optim.Optimizer):
                 mine.copy_(saved)
             for block in self._blocks:
                 torch.sub(block.base, block.ref, out=block.delta)
-        self._v = state_dict["v"].double().numpy().copy()
-        self._sigma = state_dict["sigma"].double().numpy().copy()
+        self._v = state_dict["v"].double().tolist()
+        self._sigma = state_dict["sigma"].double().tolist()
         self._scale = float(state_dict["scale"])
 
     def __repr__(self):
-        return f"TRAC(betas={self.betas.tolist()}, eps={self.eps}, scale={self._scale:.6g},\n  base={self.base!r})"
+        return f"TRAC(betas={list(self.betas)}, eps={self.eps}, scale={self._scale:.6g},\n  base={self.base!r})"
 
 
 class _Block:
@@ -205,7 +206,7 @@ class _Block:
         self.theta_views = self._views(self.theta)
         self.ref_views = self._views(self.ref)
         self.base_views = self._views(self.base)
-        self.deltas = self._views(self.delta)
+        self.flat_deltas = [view.view(-1) for view in self._views(self.delta)]
         for p, view in zip(params, self.theta_views):
             p.data = view
 
@@ -219,15 +220,12 @@ class _Block:
 
 def _inner_product(block, grads):
     """sum_i <g_i, delta_i> over a block's parameters that have a gradient, with one
-    device-to-host sync."""
-    pairs = [(g.reshape(-1), d.reshape(-1)) for g, d in zip(grads, block.deltas) if g is not None]
+    device-to-host sync. One dot per tensor reads each gradient once where it lies; gathering the
+    gradients into one flat buffer first costs two more passes over them."""
+    pairs = [(g.reshape(-1), d) for g, d in zip(grads, block.flat_deltas) if g is not None]
     if not pairs:
         return 0.0
-    if len(pairs) == len(block.params):  # the usual case: one kernel over the flat difference
-        flat_grad = torch.cat([g for g, _ in pairs])
-        h = float(torch.dot(flat_grad, block.delta))
-    else:
-        h = float(torch.stack([torch.dot(g, d) for g, d in pairs]).sum())
+    h = float(torch.stack([torch.dot(g, d) for g, d in pairs]).sum())
     if not math.isfinite(h) and all(torch.isfinite(g).all() for g, _ in pairs):
         # A float32 overflow of finite inputs; float64 holds any product of two float32s.
         h = float(sum(torch.dot(g.double(), d.double()) for g, d in pairs))

@@ -195,7 +195,7 @@ def test_20000_steps_of_one_gradient_stay_finite_and_recover(dtype):
 
     model, optimizer, scales = run_fixed_gradient(steps, dtype, gradient)
     # sigma / sqrt(2 v) grows like sqrt(t / 2): past erfi's float64 range without the bound.
-    arg = optimizer._sigma / np.sqrt(2 * optimizer._v)
+    arg = np.asarray(optimizer._sigma) / np.sqrt(2 * np.asarray(optimizer._v))
     bound = optimizer._tuner_gain * erfi(trac.MAX_ERFI_ARG) * len(BETAS)
     assert max(scales) <= bound * (1 + 1e-12)
     assert max(scales) > 1e3  # the saturated regime was reached
