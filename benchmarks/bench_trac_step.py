@@ -8,7 +8,8 @@ passes (the same for every optimizer) do not dilute the ratios. The bank rotates
 antithetic pairs because a drifting gradient drives the reference package into NaN after a few
 hundred steps (its float32 erfi overflows). Rounds interleave the optimizers and each one's
 fastest round is reported (timeit's convention: slower rounds measure the machine's other load).
-"Adam" is torch's default (single-tensor on CPU, foreach on CUDA); "Adam foreach" forces foreach.
+"Adam" is torch's default (single-tensor on CPU, foreach on CUDA); "Adam foreach" forces foreach,
+and each is compared with TRAC wrapping that same Adam.
 """
 
 import argparse
@@ -50,7 +51,7 @@ def impala_cnn_84():
 def make_optimizers(build_model, device, log_dir):
     torch.manual_seed(0)
     template = build_model().to(device)
-    models = {name: build_model().to(device) for name in ("adam", "adam_foreach", "trac", "reference")}
+    models = {name: build_model().to(device) for name in ("adam", "adam_foreach", "trac", "trac_foreach", "reference")}
     gradient_bank = []
     for _ in range(4):  # antithetic pairs keep the drift, and with it the reference's erfi, bounded
         grads = [torch.randn_like(p) * 1e-2 for p in template.parameters()]
@@ -61,6 +62,7 @@ def make_optimizers(build_model, device, log_dir):
         "adam": torch.optim.Adam(models["adam"].parameters(), lr=1e-3),
         "adam_foreach": torch.optim.Adam(models["adam_foreach"].parameters(), lr=1e-3, foreach=True),
         "trac": TRAC(torch.optim.Adam(models["trac"].parameters(), lr=1e-3)),
+        "trac_foreach": TRAC(torch.optim.Adam(models["trac_foreach"].parameters(), lr=1e-3, foreach=True)),
     }
     try:
         from trac_optimizer import start_trac
@@ -105,9 +107,9 @@ def main():
     scratch = torch.zeros(64 * 2**20, device=device) if args.cold_cache else None
     print(f"device={device} torch={torch.__version__} threads={torch.get_num_threads()} "
           f"steps={args.steps} rounds={args.rounds} cold_cache={args.cold_cache}")
-    print("| model | params | Adam (ms) | Adam foreach (ms) | TRAC(Adam) (ms) | TRAC / Adam | TRAC / Adam foreach "
-          "| reference (ms) | reference / TRAC |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| model | params | Adam (ms) | TRAC(Adam) (ms) | TRAC / Adam | Adam foreach (ms) "
+          "| TRAC(Adam foreach) (ms) | TRAC / Adam, foreach | reference (ms) | reference / TRAC |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as log_dir:
         for name, build_model in (("MLP", mlp_216k), ("IMPALA CNN", impala_cnn_84)):
             optimizers, params, gradient_bank, n_params = make_optimizers(build_model, device, log_dir)
@@ -120,8 +122,9 @@ def main():
             ms = {key: 1e3 * min(times) for key, times in rounds.items()}
             ref = ms.get("reference")
             ref_cols = f"{ref:.3f} | {ref / ms['trac']:.2f}x" if ref else "- | -"
-            print(f"| {name} | {n_params:,} | {ms['adam']:.3f} | {ms['adam_foreach']:.3f} | {ms['trac']:.3f} | "
-                  f"{ms['trac'] / ms['adam']:.2f}x | {ms['trac'] / ms['adam_foreach']:.2f}x | {ref_cols} |")
+            print(f"| {name} | {n_params:,} | {ms['adam']:.3f} | {ms['trac']:.3f} | {ms['trac'] / ms['adam']:.2f}x | "
+                  f"{ms['adam_foreach']:.3f} | {ms['trac_foreach']:.3f} | {ms['trac_foreach'] / ms['adam_foreach']:.2f}x | "
+                  f"{ref_cols} |")
 
 
 if __name__ == "__main__":
