@@ -1,6 +1,7 @@
 """Print the paper's Table 1 (cumulative reward per env and method) as markdown, from run dirs.
 
-    python experiments/aggregate.py runs/sweep --scale 1e5 [--per-task] [--include-incomplete]
+    python experiments/aggregate.py runs/sweep --scale 1e5 [--per-task] [--include-incomplete] \
+        [--methods adam,trac,crelu]
 
 Every folder under the roots that holds summary.json and metrics.jsonl (or metrics.jsonl.gz, as
 results/ keeps them) is a run. Its env and method come from the args it saved (sweep.py's
@@ -143,6 +144,18 @@ def ordered_methods(runs: list) -> list:
     return sorted(names, key=lambda m: (table.index(m) if m in table else len(table), m))
 
 
+def keep_methods(runs: list, spec: str) -> tuple:
+    """--methods a,b,c: the runs of those methods only, and the methods in that order (the tables'
+    columns, the plots' legend). Fails in one line naming a method that has no runs."""
+    order = list(dict.fromkeys(m.strip() for m in spec.split(",") if m.strip()))
+    found = ordered_methods(runs)
+    missing = [m for m in order if m not in found]
+    if not order or missing:
+        sys.exit(f"error: --methods {spec!r}: no runs of {', '.join(missing) or 'any method'}; "
+                 f"the runs hold {', '.join(found)}")
+    return [run for run in runs if run.method in order], order
+
+
 def mean_se(values) -> tuple:
     values = np.asarray(values, dtype=float)
     se = values.std(ddof=1) / math.sqrt(len(values)) if len(values) > 1 else math.nan
@@ -171,8 +184,8 @@ def p_text(p: float) -> str:
     return "–" if math.isnan(p) else f"{p:.3g}"
 
 
-def table1(runs: list, groups: dict, scale: float, decimals: int, ours: str, baseline: str) -> str:
-    envs, methods = ordered_envs(runs), ordered_methods(runs)
+def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int, ours: str, baseline: str) -> str:
+    envs = ordered_envs(runs)
     sums = {key: [cumulative_reward(run.rows) / scale for run in members] for key, members in groups.items()}
     scale_text = "" if scale == 1 else f" (divided by {scale:g})"
     out = [f"### Cumulative reward{scale_text}: mean ± standard error over seeds (number of seeds)", "",
@@ -203,10 +216,10 @@ def table1(runs: list, groups: dict, scale: float, decimals: int, ours: str, bas
     return "\n".join(out)
 
 
-def per_task_tables(runs: list, groups: dict, decimals: int) -> str:
+def per_task_tables(runs: list, groups: dict, all_methods: list, decimals: int) -> str:
     out = []
     for env in ordered_envs(runs):
-        methods = [m for m in ordered_methods(runs) if (env, m) in groups]
+        methods = [m for m in all_methods if (env, m) in groups]
         num_tasks = max(max(run.summary.get("num_tasks") or 0, 1 + max((row["task"] for row in run.rows), default=0))
                         for m in methods for run in groups[(env, m)])
         rows = []
@@ -230,6 +243,7 @@ def main() -> None:
     parser.add_argument("--baseline", default="adam", help="the method normalized improvement is relative to")
     parser.add_argument("--method", action="append", default=[], metavar="NAME=FLAGS",
                         help="a custom method of the sweep, to name its runs (repeatable)")
+    parser.add_argument("--methods", help="only these methods, in this order: adam,trac,l2init-5,...")
     args = parser.parse_args()
     if not args.scale > 0:
         sys.exit(f"error: --scale must be positive, got {args.scale}")
@@ -237,10 +251,11 @@ def main() -> None:
     runs = load_runs(args.roots, args.include_incomplete, custom)
     if not runs:
         sys.exit("error: no runs to aggregate under " + ", ".join(args.roots))
+    runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
     groups = group_runs(runs)
-    print(table1(runs, groups, args.scale, args.decimals, args.ours, args.baseline))
+    print(table1(runs, groups, methods, args.scale, args.decimals, args.ours, args.baseline))
     if args.per_task:
-        print("\n" + per_task_tables(runs, groups, args.decimals))
+        print("\n" + per_task_tables(runs, groups, methods, args.decimals))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from aggregate import carried_returns, group_runs, load_runs, ordered_envs, ordered_methods  # noqa: E402
+from aggregate import carried_returns, group_runs, keep_methods, load_runs, ordered_envs, ordered_methods  # noqa: E402
 from sweep import parse_method_specs  # noqa: E402
 
 
@@ -114,6 +114,7 @@ def main() -> None:
     parser.add_argument("--include-incomplete", action="store_true", help="plot runs that did not complete too")
     parser.add_argument("--method", action="append", default=[], metavar="NAME=FLAGS",
                         help="a custom method of the sweep, to name its runs (repeatable)")
+    parser.add_argument("--methods", help="only these methods, in this order: adam,trac,l2init-5,...")
     args = parser.parse_args()
     if args.smooth < 1:
         sys.exit(f"error: --smooth must be at least 1, got {args.smooth}")
@@ -121,7 +122,8 @@ def main() -> None:
     runs = [run for run in load_runs(args.roots, args.include_incomplete, custom) if run.rows]
     if not runs:
         sys.exit("error: no runs to plot under " + ", ".join(args.roots))
-    groups, envs, methods = group_runs(runs), ordered_envs(runs), ordered_methods(runs)
+    runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
+    groups, envs = group_runs(runs), ordered_envs(runs)
     os.makedirs(args.out, exist_ok=True)
     plot_returns(groups, envs, methods, args.smooth, os.path.join(args.out, "returns.png"))
     print(f"wrote {os.path.join(args.out, 'returns.png')}")

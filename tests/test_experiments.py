@@ -186,6 +186,24 @@ def test_aggregate_reads_gzipped_metrics_as_results_keeps_them(hand_made_runs):
     assert tool("aggregate.py", hand_made_runs).stdout == before
 
 
+def test_methods_flag_selects_and_orders_the_columns(hand_made_runs, tmp_path):
+    out = tool("aggregate.py", hand_made_runs, "--methods", "crelu,adam", "--per-task").stdout
+    header, rows = markdown_rows(out, "### Cumulative reward")
+    assert header == ["crelu", "adam"]
+    assert parse_cell(rows["CartPole-v1"][0]) == (9.0, 3.0, 2)  # crelu: 6 and 12
+    assert parse_cell(rows["CartPole-v1"][1])[::2] == (pytest.approx(51.0, abs=0.006), 3)
+    assert rows["Acrobot-v1"][0] == "–"
+    assert "against the others" not in out  # trac left out: nothing to compare it with
+    assert list(markdown_rows(out, "### Mean return per task: CartPole-v1")[1]) == ["crelu", "adam"]
+    failed = tool("aggregate.py", hand_made_runs, "--methods", "adam,reset", expect_rc=1)
+    assert failed.stderr.strip().splitlines()[-1] == (  # after the notes on the runs left out
+        "error: --methods 'adam,reset': no runs of reset; the runs hold adam, trac, crelu")
+    tool("plot.py", hand_made_runs, "--methods", "trac", "--out", tmp_path / "only_trac")
+    assert (tmp_path / "only_trac" / "returns.png").stat().st_size > 10_000
+    assert tool("plot.py", hand_made_runs, "--methods", "sgd", expect_rc=1).stderr.strip().splitlines()[-1].startswith(
+        "error: --methods 'sgd': no runs of sgd")
+
+
 def test_method_names_are_shared_between_sweep_and_aggregate():
     # Every table method, written as the sweep passes it, is recognized as itself.
     for name, flags in sweep.METHODS.items():
