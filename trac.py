@@ -135,10 +135,11 @@ class TRAC(torch.optim.Optimizer):
 
     def _update_tuners(self, h):
         h = min(max(h, -MAX_ABS_H), MAX_ABS_H)
+        h_squared = h * h
         total = 0.0
         for j, (beta, beta_squared) in enumerate(zip(self.betas, self._betas_squared)):
             # Step 3: v_j <- beta_j^2 v_j + h^2,  sigma_j <- beta_j sigma_j - h.
-            self._v[j] = beta_squared * self._v[j] + h * h
+            self._v[j] = beta_squared * self._v[j] + h_squared
             self._sigma[j] = beta * self._sigma[j] - h
             # Step 3: s_j = (eps / erfi(1/sqrt 2)) erfi(sigma_j / (sqrt(2 v_j) + eps)), argument clipped.
             arg = self._sigma[j] / (math.sqrt(2.0 * self._v[j]) + self.eps)
