@@ -15,8 +15,13 @@ factor, fed with the derivative of the loss along the scale.
 
 Numerical choices (the algorithm is otherwise exact):
 - The tuners run in float64 on the host whatever the parameters' dtype or device.
-- The base iterate is stored, never recovered by dividing by S. Each device's and dtype's
-  parameters become views of one flat buffer, so that step 5 is one kernel per copy.
+- The base iterate is never recovered by dividing by S. For a base whose step does not depend on
+  where the parameters are (SGD, Adam, AdamW, Adamax, NAdam, RAdam, RMSprop, Adagrad, each with
+  weight_decay 0) the base steps the displacement theta_base - theta_ref itself: the same update,
+  one pass and one copy fewer per step (theta_base = theta_ref + displacement, exact up to float
+  rounding). Any other base, or any weight decay, steps a stored copy of theta_base.
+- Each device's and dtype's parameters become views of one flat buffer, so that step 5 is one
+  kernel per copy.
 - erfi(x) grows like exp(x^2) and overflows float64 near x = 26.6. Each tuner's erfi argument is
   therefore clipped to +-MAX_ERFI_ARG = 6, which bounds a tuner's output at +-4.3e6 (S ~ 0.01,
   as in real runs, is x ~ 4). Only the output saturates: v and sigma keep evolving unclipped, so once
@@ -33,6 +38,12 @@ from scipy.special import erfi
 
 MAX_ERFI_ARG = 6.0
 MAX_ABS_H = 1e100
+# Bases that, without weight decay, move a parameter by an amount computed from its gradient and
+# their own state only: stepping theta_base - theta_ref gives the same update as stepping theta_base.
+_TRANSLATION_INVARIANT = (
+    torch.optim.SGD, torch.optim.Adam, torch.optim.AdamW, torch.optim.Adamax,
+    torch.optim.NAdam, torch.optim.RAdam, torch.optim.RMSprop, torch.optim.Adagrad,
+)
 
 __all__ = ["TRAC"]
 
@@ -109,11 +120,18 @@ class TRAC(torch.optim.Optimizer):
         # Step 2: h_t = <g_t, theta_base_t - theta_ref>, the loss's derivative along the scale.
         h = sum(_inner_product(block, block_grads) for block, block_grads in zip(self._blocks, grads))
 
-        # Step 1: the base steps from theta_base_t. Pointing the parameters at the base iterate's
-        # storage (no copies) lets the base see it, its state still keyed by the same Parameters.
+        # Step 1: the base steps from theta_base_t: the stored copy, or for a translation-invariant
+        # base the displacement. Pointing the parameters at that storage (no copies) lets the base
+        # step it, its state still keyed by the same Parameters.
+        translation_invariant = self._translation_invariant()
         for block in self._blocks:
-            for p, base_view in zip(block.params, block.base_views):
-                p.data = base_view
+            if translation_invariant:
+                block.drop_base_iterate()
+                views = block.delta_views
+            else:
+                views = block.base_iterate_views()
+            for p, view in zip(block.params, views):
+                p.data = view
         self.base.step()
 
         # Steps 3-4: the tuners turn h_t into S_{t+1}.
@@ -125,13 +143,20 @@ class TRAC(torch.optim.Optimizer):
         weight = max(self._scale, 0.0)
         for block, block_grads in zip(self._blocks, grads):
             idle = [(view, view.clone()) for view, g in zip(block.theta_views, block_grads) if g is None]
-            torch.sub(block.base, block.ref, out=block.delta)
+            if not translation_invariant:
+                torch.sub(block.base, block.ref, out=block.delta)
             torch.add(block.ref, block.delta, alpha=weight, out=block.theta)
             for view, weights_before in idle:  # a parameter without a gradient stays where it is
                 view.copy_(weights_before)
             for p, theta_view in zip(block.params, block.theta_views):
                 p.data = theta_view
         return loss
+
+    def _translation_invariant(self):
+        # Checked every step: a schedule may turn weight decay on or off mid-run.
+        return type(self.base) in _TRANSLATION_INVARIANT and all(
+            group.get("weight_decay", 0) == 0 for group in self.param_groups
+        )
 
     def _update_tuners(self, h):
         h = min(max(h, -MAX_ABS_H), MAX_ABS_H)
@@ -148,15 +173,17 @@ class TRAC(torch.optim.Optimizer):
         self._scale = self._tuner_gain * float(total)
 
     def _views(self, name):
-        """One kind of per-parameter view (ref_views, base_views), across all blocks in order."""
+        """One kind of per-parameter view (ref_views, delta_views), across all blocks in order."""
         return [view for block in self._blocks for view in getattr(block, name)]
 
     def state_dict(self):
-        """Everything needed to continue bit for bit: the base's state, reference, base iterate, tuners."""
+        """Everything needed to continue bit for bit: the base's state, reference, base iterate,
+        displacement (base iterate - reference) and tuners."""
         return {
             "base": self.base.state_dict(),
             "reference": [view.clone() for view in self._views("ref_views")],
-            "base_iterate": [view.clone() for view in self._views("base_views")],
+            "base_iterate": [copy for block in self._blocks for copy in block.base_iterate_copies()],
+            "displacement": [view.clone() for view in self._views("delta_views")],
             "v": torch.tensor(self._v, dtype=torch.float64),
             "sigma": torch.tensor(self._sigma, dtype=torch.float64),
             "scale": self._scale,
@@ -170,17 +197,19 @@ class TRAC(torch.optim.Optimizer):
                 f"TRAC state has betas={state_dict['betas']}, eps={state_dict['eps']}; "
                 f"this TRAC has betas={list(self.betas)}, eps={self.eps}"
             )
-        ref_views, base_views = self._views("ref_views"), self._views("base_views")
-        if len(state_dict["reference"]) != len(ref_views):
-            raise ValueError(
-                f"TRAC state holds {len(state_dict['reference'])} parameters, this TRAC has {len(ref_views)}"
-            )
+        n_params = len(self._views("ref_views"))
+        if len(state_dict["reference"]) != n_params:
+            raise ValueError(f"TRAC state holds {len(state_dict['reference'])} parameters, this TRAC has {n_params}")
         self.base.load_state_dict(state_dict["base"])
+        references, base_iterates = state_dict["reference"], state_dict["base_iterate"]
+        # A state saved before the displacement was stored: recompute it as the old steps did.
+        displacements = state_dict.get("displacement") or [b - r for b, r in zip(base_iterates, references)]
+        offset = 0
         with torch.no_grad():
-            for mine, saved in zip(ref_views + base_views, state_dict["reference"] + state_dict["base_iterate"]):
-                mine.copy_(saved)
             for block in self._blocks:
-                torch.sub(block.base, block.ref, out=block.delta)
+                end = offset + len(block.params)
+                block.load(references[offset:end], base_iterates[offset:end], displacements[offset:end])
+                offset = end
         self._v = state_dict["v"].double().tolist()
         self._sigma = state_dict["sigma"].double().tolist()
         self._scale = float(state_dict["scale"])
@@ -193,8 +222,8 @@ class _Block:
     """The parameters of one device and dtype, with TRAC's copies of them laid out flat, so that
     step 5 costs one kernel per copy instead of one per parameter tensor.
 
-    The parameters' data become views of ``theta``; ``base``, ``ref`` and ``delta`` (base - ref)
-    hold the same layout.
+    The parameters' data become views of ``theta``; ``ref`` and ``delta`` (theta_base - theta_ref)
+    hold the same layout, and so does ``base`` (theta_base) while the base needs a stored iterate.
     """
 
     def __init__(self, params):
@@ -202,14 +231,37 @@ class _Block:
         with torch.no_grad():
             self.theta = torch.cat([p.detach().reshape(-1) for p in params])
         self.ref = self.theta.clone()
-        self.base = self.theta.clone()
         self.delta = torch.zeros_like(self.theta)
+        self.base = self.base_views = None
         self.theta_views = self._views(self.theta)
         self.ref_views = self._views(self.ref)
-        self.base_views = self._views(self.base)
-        self.flat_deltas = [view.view(-1) for view in self._views(self.delta)]
+        self.delta_views = self._views(self.delta)
+        self.flat_deltas = [view.view(-1) for view in self.delta_views]
         for p, view in zip(params, self.theta_views):
             p.data = view
+
+    def base_iterate_views(self):
+        """Views of the stored theta_base, rebuilt as ref + delta if the last step stepped delta."""
+        if self.base is None:
+            self.base = self.ref + self.delta
+            self.base_views = self._views(self.base)
+        return self.base_views
+
+    def drop_base_iterate(self):
+        """From now on delta alone carries theta_base."""
+        self.base = self.base_views = None
+
+    def base_iterate_copies(self):
+        if self.base is not None:
+            return [view.clone() for view in self.base_views]
+        return [ref + delta for ref, delta in zip(self.ref_views, self.delta_views)]
+
+    def load(self, references, base_iterates, displacements):
+        # The saved theta_base is kept as saved, in case the next step's base steps a stored one.
+        self.base_iterate_views()
+        mine = self.ref_views + self.base_views + self.delta_views
+        for view, saved in zip(mine, [*references, *base_iterates, *displacements]):
+            view.copy_(saved)
 
     def _views(self, flat):
         views, offset = [], 0

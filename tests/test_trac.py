@@ -19,6 +19,7 @@ class NumpyTRACWithSGD:
 
     def __init__(self, theta0, lr, betas=BETAS, eps=EPS):
         self.lr = lr
+        self.weight_decay = 0.0
         self.betas = np.array(betas)
         self.eps = eps
         self.ref = theta0.copy()
@@ -30,7 +31,7 @@ class NumpyTRACWithSGD:
 
     def step(self, g):
         h = float(g @ (self.base - self.ref))  # step 2
-        self.base = self.base - self.lr * g  # step 1 (SGD)
+        self.base = self.base - self.lr * (g + self.weight_decay * self.base)  # step 1 (SGD)
         self.v = self.betas**2 * self.v + h**2  # step 3
         self.sigma = self.betas * self.sigma - h
         s = (self.eps / erfi(1 / np.sqrt(2))) * erfi(self.sigma / (np.sqrt(2 * self.v) + self.eps))
@@ -85,7 +86,15 @@ def test_matches_float64_reference_on_a_noisy_quadratic_loss():
     assert max(scales) > 0.1
 
 
-def test_matches_float64_reference_with_negative_scales():
+WEIGHT_DECAY_SCHEDULES = {
+    "off": lambda t: 0.0,  # SGD steps the displacement theta_base - theta_ref in place
+    "on": lambda t: 0.01,  # SGD steps a stored theta_base
+    "on from step 200 to 400": lambda t: 0.01 if 200 <= t < 400 else 0.0,  # both, and the switches
+}
+
+
+@pytest.mark.parametrize("weight_decay", WEIGHT_DECAY_SCHEDULES.values(), ids=WEIGHT_DECAY_SCHEDULES.keys())
+def test_matches_float64_reference_with_negative_scales(weight_decay):
     # Gradients fed from outside with a drift against the base's motion: S goes negative, the
     # clip at 0 pins the weights to the reference, and then S recovers.
     params = make_params(seed=3)
@@ -96,6 +105,7 @@ def test_matches_float64_reference_with_negative_scales():
     direction = rng.normal(size=n)
     scales = []
     for t in range(600):
+        optimizer.param_groups[0]["weight_decay"] = reference.weight_decay = weight_decay(t)
         sign = 1.0 if (t // 60) % 2 == 0 else -1.0
         g = 0.5 * sign * direction + rng.normal(size=n)
         set_grads(params, g)
@@ -148,13 +158,16 @@ def test_first_step_keeps_the_weights_at_the_reference():
     assert any(not torch.equal(b, r) for b, r in zip(base_iterate, reference))
 
 
-def test_base_iterate_is_exactly_plain_adams():
-    # The base optimizer sees the g_t sequence and nothing else: its iterate equals plain Adam's
-    # bit for bit, however small S is (the reference package shrinks it by S / (S + eps)).
+@pytest.mark.parametrize("weight_decay", [0.0, 0.1])
+def test_base_iterate_is_plain_adams(weight_decay):
+    # The base optimizer sees the g_t sequence and nothing else: its iterate equals plain AdamW's,
+    # however small S is (the reference package shrinks it by S / (S + eps)). With weight decay
+    # the base steps a stored theta_base: bit for bit. Without, it steps theta_base - theta_ref,
+    # which rounds differently: equal to float32 rounding.
     params = make_params(dtype=torch.float32)
     twins = [torch.nn.Parameter(p.detach().clone()) for p in params]
-    optimizer = TRAC(torch.optim.Adam(params, lr=1e-2))
-    adam = torch.optim.Adam(twins, lr=1e-2)
+    optimizer = TRAC(torch.optim.AdamW(params, lr=1e-2, weight_decay=weight_decay))
+    adamw = torch.optim.AdamW(twins, lr=1e-2, weight_decay=weight_decay)
     rng = np.random.default_rng(0)
     n = sum(p.numel() for p in params)
     for _ in range(50):
@@ -162,9 +175,14 @@ def test_base_iterate_is_exactly_plain_adams():
         set_grads(params, g)
         set_grads(twins, g)
         optimizer.step()
-        adam.step()
+        adamw.step()
     for b, twin in zip(optimizer.state_dict()["base_iterate"], twins):
-        assert torch.equal(b, twin)
+        if weight_decay:
+            assert torch.equal(b, twin)
+        else:
+            torch.testing.assert_close(b, twin.detach(), rtol=0, atol=1e-6)
+    # Without weight decay TRAC keeps no copy of theta_base: that is the point of the displacement.
+    assert all(block.base is None for block in optimizer._blocks) == (weight_decay == 0)
 
 
 def run_fixed_gradient(steps, dtype, gradient_for_step):
@@ -263,10 +281,11 @@ def make_model():
     return torch.nn.Sequential(torch.nn.Linear(5, 32), torch.nn.ReLU(), torch.nn.Linear(32, 1))
 
 
-def test_checkpoint_resume_is_bit_for_bit(tmp_path):
+@pytest.mark.parametrize("weight_decay", [0.0, 0.1])
+def test_checkpoint_resume_is_bit_for_bit(tmp_path, weight_decay):
     torch.manual_seed(0)
     model = make_model()
-    optimizer = TRAC(torch.optim.Adam(model.parameters(), lr=1e-2))
+    optimizer = TRAC(torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=weight_decay))
     train_steps(model, optimizer, 40, seed=1)
     path = tmp_path / "ckpt.pt"
     torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict()}, path)
@@ -274,8 +293,10 @@ def test_checkpoint_resume_is_bit_for_bit(tmp_path):
 
     torch.manual_seed(123)  # a different init: everything must come from the checkpoint
     resumed_model = make_model()
-    resumed = TRAC(torch.optim.Adam(resumed_model.parameters(), lr=1e-2))
+    resumed = TRAC(torch.optim.AdamW(resumed_model.parameters(), lr=1e-2, weight_decay=weight_decay))
     checkpoint = torch.load(path, weights_only=True)
+    if weight_decay:  # a state saved before TRAC stored the displacement: it is base_iterate - reference
+        del checkpoint["optimizer"]["displacement"]
     resumed_model.load_state_dict(checkpoint["model"])
     resumed.load_state_dict(checkpoint["optimizer"])
     train_steps(resumed_model, resumed, 40, seed=2)
