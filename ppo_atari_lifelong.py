@@ -352,15 +352,16 @@ def main():
             dir=args.run_dir,
         )
 
-    interrupted = False
+    interrupted = 0  # the signal that asked for a stop: SIGINT (Ctrl-C) or SIGTERM (a scheduler, kill)
 
-    def on_sigint(signum, frame):
+    def on_stop_signal(signum, frame):
         nonlocal interrupted
-        interrupted = True
-        # A second Ctrl-C stops at once (KeyboardInterrupt), still leaving a summary behind.
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        if interrupted:  # a second signal stops at once, still leaving a summary behind
+            raise KeyboardInterrupt
+        interrupted = signum
 
-    signal.signal(signal.SIGINT, on_sigint)
+    signal.signal(signal.SIGINT, on_stop_signal)
+    signal.signal(signal.SIGTERM, on_stop_signal)
 
     obs_buf = torch.zeros((args.num_steps, args.num_envs, FRAME_STACK, FRAME_SIZE, FRAME_SIZE), dtype=torch.uint8, device=device)
     actions_buf = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
@@ -589,7 +590,7 @@ def main():
             wandb.finish()
     if update < total_updates:
         print(f"interrupted after update {update}/{total_updates}; continue with --resume {args.run_dir}", file=sys.stderr)
-        sys.exit(130)
+        sys.exit(128 + (interrupted or signal.SIGINT))
 
 
 if __name__ == "__main__":

@@ -408,16 +408,17 @@ if __name__ == "__main__":
             "args": dataclasses.asdict(args),
         })
 
-    stop_requested = False
+    stop_requested = 0  # the signal that asked for a stop: SIGINT (Ctrl-C) or SIGTERM (a scheduler, kill)
 
     def request_stop(signum, frame):
         global stop_requested
-        if stop_requested:  # a second Ctrl-C stops at once
+        if stop_requested:  # a second signal stops at once
             raise KeyboardInterrupt
-        stop_requested = True
-        print("\nnotice: stopping after this update (Ctrl-C again to stop now)", flush=True)
+        stop_requested = signum
+        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)", flush=True)
 
     signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
 
     # Rollout storage, (time, env) first. In episode mode env i's data is rows [0, length_i);
     # rows past it hold stale data that the valid mask drops.
@@ -645,5 +646,5 @@ if __name__ == "__main__":
             wandb.finish()
     if not completed:
         print(f"interrupted after update {stats['updates']}; continue with --resume {args.run_dir}")
-        sys.exit(130)
+        sys.exit(128 + (stop_requested or signal.SIGINT))
     print(f"done: cumulative_reward {stats['cumulative_reward']:.1f}, outputs in {args.run_dir}")

@@ -286,15 +286,16 @@ def truncate_metrics(path: str, last_update: int) -> None:
     os.replace(tmp, path)
 
 
-stop_requested = False
+stop_requested = 0  # the signal that asked for a stop: SIGINT (Ctrl-C) or SIGTERM (a scheduler, kill)
 
 
 def request_stop(signum, frame):
     global stop_requested
-    stop_requested = True
-    # A second Ctrl-C aborts at once (the crash path still writes the summary).
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    print("\ninterrupt: finishing this update, then saving a checkpoint (Ctrl-C again to abort)", file=sys.stderr)
+    if stop_requested:  # a second signal aborts at once (the crash path still writes the summary)
+        raise KeyboardInterrupt
+    stop_requested = signum
+    print(f"\n{signal.Signals(signum).name}: finishing this update, then saving a checkpoint (again to abort)",
+          file=sys.stderr)
 
 
 if __name__ == "__main__":
@@ -427,6 +428,7 @@ if __name__ == "__main__":
         write_json_atomic(summary_path, summary(completed=False))
 
     signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
     session_start_time = time.time()
     session_start_step = global_step
     last_plain_progress = 0.0
@@ -604,5 +606,5 @@ if __name__ == "__main__":
     if not completed:
         print(f"interrupted after update {update_done}/{total_updates}; resume with --resume {args.run_dir}",
               file=sys.stderr)
-        sys.exit(130)
+        sys.exit(128 + (stop_requested or signal.SIGINT))
     print(f"done: {total_updates} updates, {global_step} steps, cumulative reward {stats['cumulative_reward']:.1f}")

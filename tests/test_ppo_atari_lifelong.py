@@ -150,7 +150,8 @@ def test_resume_without_checkpoint_fails_fast(tmp_path):
     assert len(lines) == 1 and "checkpoint" in lines[0], result.stderr
 
 
-def test_sigint_then_resume_completes_without_gaps(tmp_path):
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_sigint_or_sigterm_then_resume_completes_without_gaps(stop_signal, tmp_path):
     run_dir = str(tmp_path / "run")
     flags = [*TINY, "--optimizer", "trac", "--checkpoint-every", "0", "--run-dir", run_dir]
     # 3 tasks of 3 updates: the third task cycles back to the first game.
@@ -164,9 +165,9 @@ def test_sigint_then_resume_completes_without_gaps(tmp_path):
         if os.path.exists(metrics_path) and os.path.getsize(metrics_path) > 0:
             break
         time.sleep(0.05)
-    process.send_signal(signal.SIGINT)
+    process.send_signal(stop_signal)
     _, stderr = process.communicate(timeout=240)
-    assert process.returncode == 130, stderr
+    assert process.returncode == 128 + stop_signal, stderr
 
     summary = read_summary(run_dir)
     rows = read_metrics(run_dir)

@@ -259,13 +259,14 @@ def wait_for_lines(path, count, process, timeout=300):
     raise AssertionError(f"{path} never reached {count} lines")
 
 
-def test_ctrl_c_then_resume_matches_uninterrupted(reference_run, tmp_path):
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_ctrl_c_or_sigterm_then_resume_matches_uninterrupted(stop_signal, reference_run, tmp_path):
     process = subprocess.Popen(command(tmp_path, REFERENCE + ["--checkpoint-every", "0"]), stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, cwd=REPO)
     wait_for_lines(tmp_path / "metrics.jsonl", 1, process)
-    process.send_signal(signal.SIGINT)
+    process.send_signal(stop_signal)
     process.communicate(timeout=300)
-    assert process.returncode == 130
+    assert process.returncode == 128 + stop_signal
     summary = read_summary(tmp_path)
     assert summary["completed"] is False and 1 <= summary["updates"] < REFERENCE_UPDATES
     assert len(read_metrics(tmp_path)) == summary["updates"]

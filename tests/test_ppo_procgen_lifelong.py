@@ -11,6 +11,7 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+import pytest
 from run_files import read_metrics, read_summary  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -186,7 +187,8 @@ def test_adam_run_and_bad_flags_fail_fast(tmp_path):
     assert any(r["approx_kl"] > 0 for r in rows), "Adam moves the policy"
 
 
-def test_interrupt_then_resume_completes_the_schedule(tmp_path):
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_interrupt_then_resume_completes_the_schedule(stop_signal, tmp_path):
     run_dir = tmp_path / "run"
     updates_per_task = 4
     flags = [*TINY, "--steps-per-task", str(BATCH * updates_per_task), "--optimizer", "trac",
@@ -197,9 +199,9 @@ def test_interrupt_then_resume_completes_the_schedule(tmp_path):
     while not (metrics.exists() and metrics.read_text().count("\n") >= 1):
         assert process.poll() is None and time.time() < deadline, "the run should still be going"
         time.sleep(0.05)
-    process.send_signal(signal.SIGINT)
+    process.send_signal(stop_signal)
     rc, stdout, stderr = finish(process)
-    assert rc == 130, stderr
+    assert rc == 128 + stop_signal, stderr
     summary = read_summary(run_dir)
     interrupted_at = summary["updates"]
     assert summary["completed"] is False and 1 <= interrupted_at < updates_per_task * NUM_TASKS
