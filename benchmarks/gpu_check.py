@@ -49,7 +49,7 @@ def run(command, timeout, env=None):
 
 
 def check_trac_tests(device, quick, timeout):
-    subset = ["-k", "reference or nonfinite or checkpoint or dtypes"] if quick else []
+    subset = ["-k", "noisy_quadratic or nonfinite_first or several_dtypes"] if quick else []  # CI runs them all anyway
     code, output = run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_trac.py",
                         *subset], timeout, env={**os.environ, "TRAC_TEST_DEVICE": device})
     summary = re.findall(r"^=*\s*(\d+ passed.*?)\s*=*$", output, re.M)

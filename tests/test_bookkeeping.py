@@ -1,4 +1,6 @@
-"""The run bookkeeping the three scripts share: one block, the same behaviour, tested on each script.
+"""The run bookkeeping the three scripts share: one block, the same behaviour. The first test checks
+that the block is byte-identical; its logic is then tested on one script, and each script's own
+wiring into it (validation, sizes, warm start, checkpoint name, resume) on all three.
 
 Every refusal must be one line on stderr with exit code 2, within seconds and before any
 environment starts; resumes take the run's own flags; no run dir is ever shared or silently lost.
@@ -120,6 +122,12 @@ def malicious_checkpoint(path, marker):
     torch.save({"script": "x", "payload": Payload()}, path)
 
 
+# Refusals whose check or wiring is the script's own: its validation, its memory estimate, its warm
+# start, its name in the checkpoint, and that its refusals come before it builds an env.
+SCRIPT_SPECIFIC_REFUSALS = ("non-finite learning rate", "no memory for the size", "warm start longer than the run",
+                            "checkpoint of another script", "run dir holding a run", "schedule change on resume")
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script, completed_runs, tmp_path):
     other = completed_runs[SCRIPTS[(SCRIPTS.index(script) + 1) % 3]]
@@ -156,6 +164,8 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
         "schedule change on resume": (["--resume", str(own), "--num-tasks", "5"], "--num-tasks cannot change"),
         "algorithm change on resume": (["--resume", str(own), "--learning-rate", "0.5"], "--learning-rate cannot change"),
     }
+    if script != SCRIPTS[0]:  # the rest is the shared block's code: the first script shows it
+        cases = {name: case for name, case in cases.items() if name in SCRIPT_SPECIFIC_REFUSALS}
     began = time.time()
     processes = {name: start(script, *flags) for name, (flags, _) in cases.items()}
     for name, process in processes.items():
@@ -184,8 +194,8 @@ def test_resume_keeps_the_runs_flags_and_allows_the_safe_ones(script, completed_
     assert summary["args"]["num_tasks"] == 2 and summary["args"]["resume"] == str(run_dir)
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_a_run_killed_before_its_first_checkpoint_resumes_by_starting_over(script, completed_runs, tmp_path):
+def test_a_run_killed_before_its_first_checkpoint_resumes_by_starting_over(completed_runs, tmp_path):
+    script = SCRIPTS[0]  # the start-over logic is the shared block's: one script shows it
     run_dir = tmp_path / "run"
     process = subprocess.Popen(command(script, *TINY[script], "--no-cuda", "--checkpoint-every", "0",
                                        "--run-dir", str(run_dir)), env=ENV, cwd=REPO,
@@ -209,13 +219,12 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_by_starting_over(scrip
     assert read_summary(run_dir)["completed"] is True
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_default_run_dirs_never_collide(script, tmp_path):
+def test_default_run_dirs_never_collide(tmp_path):
     # Two identical commands whose default run dir is already taken (as if started in the same
-    # second): each gets a dir of its own.
+    # second): each gets a dir of its own. new_run_dir is in the shared block: one script shows it.
+    script = "ppo_control_lifelong.py"
     now = int(time.time())
-    taken = [f"{name}__collide__trac__1__{t}" for t in range(now, now + 200)
-             for name in ("CartPole-v1", "chaser", "UpNDown-Galaxian")]
+    taken = [f"CartPole-v1__collide__trac__1__{t}" for t in range(now, now + 200)]
     for name in taken:
         os.makedirs(tmp_path / "runs" / name)
     flags = TINY[script] + ["--no-cuda", "--exp-name", "collide"]
@@ -237,8 +246,8 @@ def test_summaries_share_their_keys(completed_runs):
             "sps", "args"} == keys[0]
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_track_without_a_wandb_login_is_one_line(script, tmp_path):
+def test_track_without_a_wandb_login_is_one_line(tmp_path):
+    script = "ppo_procgen_lifelong.py"  # the W&B start is in the shared block: one script shows it
     env = {k: v for k, v in ENV.items() if not k.startswith("WANDB_")}
     env.update(WANDB_MODE="online", WANDB_API_KEY="", HOME=str(tmp_path), WANDB_CONFIG_DIR=str(tmp_path))
     rc, _, stderr = finish(start(script, *TINY[script], "--no-cuda", "--track", "--run-dir", str(tmp_path / "run"),

@@ -155,8 +155,9 @@ def test_resume_without_checkpoint_fails_fast(tmp_path):
     assert len(lines) == 1 and "no checkpoint.pt" in lines[0], result.stderr
 
 
-@pytest.mark.parametrize("stop_signal, track", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)],
-                         ids=["SIGINT", "SIGTERM", "SIGINT with W&B"])
+# The handlers are the shared bookkeeping block's: the control tests cover SIGTERM and W&B, this one
+# that the game schedule comes through an interruption.
+@pytest.mark.parametrize("stop_signal, track", [(signal.SIGINT, False)], ids=["SIGINT"])
 def test_sigint_or_sigterm_then_resume_completes_without_gaps(stop_signal, track, tmp_path):
     run_dir = str(tmp_path / "run")
     flags = [*TINY, "--optimizer", "trac", "--checkpoint-every", "0", "--run-dir", run_dir] + (["--track"] if track else [])

@@ -266,8 +266,8 @@ def wait_for_lines(path, count, process, timeout=300):
     raise AssertionError(f"{path} never reached {count} lines")
 
 
-@pytest.mark.parametrize("stop_signal, track", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)],
-                         ids=["SIGINT", "SIGTERM", "SIGINT with W&B"])
+@pytest.mark.parametrize("stop_signal, track", [(signal.SIGINT, False), (signal.SIGTERM, True)],
+                         ids=["SIGINT", "SIGTERM with W&B"])
 def test_ctrl_c_or_sigterm_then_resume_matches_uninterrupted(stop_signal, track, reference_run, tmp_path):
     flags = REFERENCE + ["--checkpoint-every", "0"] + (["--track"] if track else [])
     process = subprocess.Popen(command(tmp_path, flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -204,8 +204,9 @@ def test_adam_run_and_bad_flags_fail_fast(tmp_path):
     assert any(r["approx_kl"] > 0 for r in rows), "Adam moves the policy"
 
 
-@pytest.mark.parametrize("stop_signal, track", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)],
-                         ids=["SIGINT", "SIGTERM", "SIGINT with W&B"])
+# The handlers are the shared bookkeeping block's: the control tests cover SIGINT, this one that the
+# level schedule and the W&B run come through an interruption.
+@pytest.mark.parametrize("stop_signal, track", [(signal.SIGTERM, True)], ids=["SIGTERM with W&B"])
 def test_interrupt_then_resume_completes_the_schedule(stop_signal, track, tmp_path):
     run_dir = tmp_path / "run"
     updates_per_task = 4
