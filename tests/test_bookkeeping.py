@@ -122,10 +122,10 @@ def malicious_checkpoint(path, marker):
     torch.save({"script": "x", "payload": Payload()}, path)
 
 
-# Refusals whose check or wiring is the script's own: its validation, its memory estimate, its warm
-# start, its name in the checkpoint, and that its refusals come before it builds an env.
+# Refusals whose check is the script's own: its validation, its memory estimate, its warm start and
+# its name in the checkpoint (each also shows that the script refuses before it builds an env).
 SCRIPT_SPECIFIC_REFUSALS = ("non-finite learning rate", "no memory for the size", "warm start longer than the run",
-                            "checkpoint of another script", "run dir holding a run", "schedule change on resume")
+                            "checkpoint of another script")
 
 
 @pytest.mark.parametrize("script", SCRIPTS)

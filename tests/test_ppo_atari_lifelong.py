@@ -160,7 +160,8 @@ def test_resume_without_checkpoint_fails_fast(tmp_path):
 @pytest.mark.parametrize("stop_signal, track", [(signal.SIGINT, False)], ids=["SIGINT"])
 def test_sigint_or_sigterm_then_resume_completes_without_gaps(stop_signal, track, tmp_path):
     run_dir = str(tmp_path / "run")
-    flags = [*TINY, "--optimizer", "trac", "--checkpoint-every", "0", "--run-dir", run_dir] + (["--track"] if track else [])
+    flags = [*TINY, "--optimizer", "trac", "--checkpoint-every", "0", "--reward-processing", "normalize",
+             "--run-dir", run_dir] + (["--track"] if track else [])
     # 3 tasks of 3 updates: the third task cycles back to the first game.
     flags[flags.index("--steps-per-task") + 1] = "192"
     flags[flags.index("--num-tasks") + 1] = "3"
@@ -185,7 +186,8 @@ def test_sigint_or_sigterm_then_resume_completes_without_gaps(stop_signal, track
     assert [r["update"] for r in rows] == list(range(1, summary["updates"] + 1))
     assert os.path.exists(os.path.join(run_dir, "checkpoint.pt"))
 
-    result = run_script("--resume", run_dir, "--no-cuda")
+    # --checkpoint-every may change on resume: a checkpoint after every update, the last one's read below.
+    result = run_script("--resume", run_dir, "--no-cuda", "--checkpoint-every", "1")
     assert result.returncode == 0, result.stderr
     rows = read_metrics(run_dir)
     summary = read_summary(run_dir)
@@ -201,6 +203,12 @@ def test_sigint_or_sigterm_then_resume_completes_without_gaps(stop_signal, track
     if track:  # the resumed session logs to the first one's W&B run
         run_id = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["wandb_run_id"]
         assert wandb_run_ids(run_dir) == [run_id, run_id]
+    # --reward-processing normalize: the statistics start afresh at each game (the last one has seen
+    # its 3 updates x 32 steps x 2 envs only), and PPO learned from the clipped, normalized rewards.
+    normalizer = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["reward_normalizer"]
+    assert normalizer["count"] == pytest.approx(1e-4 + 3 * 32 * 2)
+    assert all(abs(r["learned_reward_mean"]) <= 10 for r in rows)
+    assert any(r["learned_reward_mean"] != pytest.approx(r["raw_reward_mean"]) for r in rows if r["raw_reward_mean"])
 
 
 def test_rebuilding_envs_does_not_leak_threads_or_memory():
@@ -300,12 +308,3 @@ def test_warm_start_wraps_a_fresh_adam_unless_told_to_keep_it(tmp_path):
         state = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["optimizer"]["base"]
         assert state["state"][0]["step"] == steps and state["param_groups"][0]["eps"] == eps, name
         assert read_metrics(str(tmp_path / name))[0]["scale"] is None
-
-
-def test_reward_normalizer_resets_at_each_game(tmp_path):
-    result = run_script(*TINY, "--reward-processing", "normalize", "--run-dir", str(tmp_path / "run"))
-    assert result.returncode == 0, result.stderr
-    normalizer = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["reward_normalizer"]
-    assert normalizer["count"] == pytest.approx(1e-4 + 2 * 32 * 2)  # the last game's 2 updates x 32 steps x 2 envs
-    rows = read_metrics(str(tmp_path / "run"))
-    assert all(abs(r["learned_reward_mean"]) <= 10 for r in rows)

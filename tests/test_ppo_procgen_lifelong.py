@@ -181,7 +181,6 @@ def test_adam_run_and_bad_flags_fail_fast(tmp_path):
         "negative tasks": ["--num-tasks", "-1"],
         "short task": ["--num-envs", "4", "--num-steps", "64", "--steps-per-task", "100"],
         "warmstart with adam": ["--optimizer", "adam", "--warmstart-steps", "1000"],
-        "resume without checkpoint": ["--resume", str(tmp_path)],
     }
     failing = {name: start(tmp_path / name.replace(" ", "_"), *flags) for name, flags in bad_flags.items()}
     for name, process in failing.items():
