@@ -598,7 +598,7 @@ class Run:
         every, updates = self.args.checkpoint_every, self.stats["updates"]
         return every > 0 and updates % every == 0 and updates < self.total_updates
 
-    def save_checkpoint(self, state: dict) -> None:
+    def save_checkpoint(self, state: dict, completed: bool = False) -> None:
         """The script's state (models, optimizer, its own generators) with the run's counters, args and
         every global generator, written atomically; then summary.json."""
         checkpoint = {**state, "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": self.stats["updates"],
@@ -606,7 +606,7 @@ class Run:
                       "wandb_run_id": self.wandb_run_id}
         torch.save(checkpoint, self.path["checkpoint.pt"] + ".tmp")
         os.replace(self.path["checkpoint.pt"] + ".tmp", self.path["checkpoint.pt"])
-        self.write_summary(completed=False)
+        self.write_summary(completed)
 
     def write_summary(self, completed: bool) -> None:
         stats = self.stats
@@ -632,8 +632,9 @@ class Run:
         An interrupted run's exit_code is 128 + the signal (130 for Ctrl-C, 143 for SIGTERM)."""
         completed = self.stats["updates"] == self.total_updates
         if self.args.checkpoint_every > 0 or not completed:
-            self.save_checkpoint(state)
-        self.write_summary(completed)
+            self.save_checkpoint(state, completed)
+        else:
+            self.write_summary(completed)
         if sys.stdout.isatty():
             print()
         if not completed:
