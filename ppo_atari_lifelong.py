@@ -162,6 +162,10 @@ def minimal_action_count(rom_id: str) -> int:
     return len(ale.getMinimalActionSet())
 
 
+def game_name(rom_id: str) -> str:
+    """The CamelCase name of an ale-py ROM id: "up_n_down" -> "UpNDown"."""
+    return "".join(part.capitalize() for part in rom_id.split("_"))
+
 
 @functools.lru_cache
 def resolve_games(spec: str) -> tuple:
@@ -174,11 +178,11 @@ def resolve_games(spec: str) -> tuple:
     for name in names:
         rom_id = to_rom_id(name)
         if rom_id is None:
-            known = ["".join(part.capitalize() for part in r.split("_")) for r in roms.get_all_rom_ids()]
+            known = [game_name(r) for r in roms.get_all_rom_ids()]
             close = difflib.get_close_matches(name, known, n=3)
             hint = f" (did you mean {', '.join(close)}?)" if close else ""
             refuse(f"unknown game {name!r}: not an ale-py ROM{hint}")
-        games.append(("".join(part.capitalize() for part in rom_id.split("_")), rom_id))
+        games.append((game_name(rom_id), rom_id))
     counts = {name: minimal_action_count(rom_id) for name, rom_id in dict(games).items()}
     if len(set(counts.values())) > 1:
         listed = ", ".join(f"{name}={count}" for name, count in counts.items())
