@@ -239,11 +239,11 @@ def return_range(groups: dict, env: str, methods: list) -> tuple:
     return min(returns), max(returns)
 
 
-def normalized_scores(groups: dict, env: str, methods: list) -> dict:
-    """{method: per-seed mean normalized reward} (see normalized_table)."""
+def normalized_scores(groups: dict, env: str, methods: list) -> tuple:
+    """((lowest, highest) return, {method: per-seed mean normalized reward}) (see normalized_table)."""
     low, high = return_range(groups, env, methods)
-    return {m: [float(np.mean((carried_returns(run.rows) - low) / (high - low))) for run in groups.get((env, m), [])]
-            for m in methods}
+    return (low, high), {m: [float(np.mean((carried_returns(run.rows) - low) / (high - low)))
+                             for run in groups.get((env, m), [])] for m in methods}
 
 
 def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
@@ -253,8 +253,7 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
     run's updates; mean ± standard error over seeds, and Welch's p against `ours`."""
     out_rows = []
     for env in ordered_envs(runs):
-        low, high = return_range(groups, env, methods)
-        scores = normalized_scores(groups, env, methods)
+        (low, high), scores = normalized_scores(groups, env, methods)
         out_rows.append([env, f"{low:.1f} to {high:.1f}", *(cell(scores[m], 3) for m in methods),
                          *(p_text(welch_p(scores.get(ours, []), scores[m])) for m in methods if m != ours)])
     header = ["env", "return range", *methods, *(f"p {ours} vs {m}" for m in methods if m != ours)]

@@ -138,7 +138,7 @@ def plot_bars(groups: dict, envs: list, methods: list, score: str, path: str) ->
     for ax, env in zip(axes, envs):
         present = [m for m in methods if (env, m) in groups]
         if score == "normalized":
-            values = normalized_scores(groups, env, present)
+            _, values = normalized_scores(groups, env, present)
         else:
             values = {m: [cumulative_reward(run.rows) for run in groups[(env, m)]] for m in present}
         means = [np.mean(values[m]) for m in present]

@@ -57,10 +57,10 @@ METHOD_ARG_DEFAULTS = {
     "warmstart_updates": 0,
     "warmstart_steps": 0,
 }
+COMMAND_FILE = "sweep_command.json"  # the script and flags that started the run, recorded by the sweep
 # What a run that is started over must not find: the scripts refuse a dir that holds a run.
 STALE_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt", "metrics.jsonl.tmp", "summary.json.tmp",
-               "checkpoint.pt.tmp", "sweep_command.json")
-COMMAND_FILE = "sweep_command.json"  # the script and flags that started the run, recorded by the sweep
+               "checkpoint.pt.tmp", COMMAND_FILE)
 
 
 def fail(message: str) -> None:
