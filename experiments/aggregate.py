@@ -2,6 +2,7 @@
 
     python experiments/aggregate.py runs/sweep --scale 1e5 [--per-task] [--include-incomplete] \
         [--methods adam,trac,crelu]
+    python experiments/aggregate.py runs/sweep --best-setting adamw    # "<env> <weight decay>" lines
 
 Every folder under the roots that holds summary.json and metrics.jsonl (or metrics.jsonl.gz, as
 results/ keeps them) is a run. Its env and method come from the args it saved (sweep.py's
@@ -15,13 +16,14 @@ import gzip
 import json
 import math
 import os
+import shlex
 import sys
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import stats
 
-from sweep import METHODS, env_label, method_of, parse_method_specs, suite_of
+from sweep import METHOD_ARG_DEFAULTS, METHODS, env_label, method_of, parse_method_specs, placeholder, suite_of
 
 SUITE_ORDER = ("control", "procgen", "atari")
 
@@ -264,6 +266,28 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
                       "in this table, then averaged over the run's updates."])
 
 
+def best_settings(runs: list, name: str) -> dict:
+    """{env: (value, mean cumulative reward, seeds)}: for a method with a swept parameter (adamw's
+    weight decay, l2init's lambda), the value whose runs have the highest mean cumulative reward in
+    each env (ties: the smallest value)."""
+    param = next((placeholder(f) for f in shlex.split(METHODS.get(name, "")) if placeholder(f)), None)
+    if param is None:
+        swept = [m for m, flags in METHODS.items() if any(placeholder(f) for f in shlex.split(flags))]
+        sys.exit(f"error: --best-setting {name!r}: not a method with a swept parameter ({', '.join(swept)})")
+    sums = {}
+    for run in runs:
+        if run.method == name or run.method.startswith(name + "-"):
+            value = float(run.summary["args"].get(param, METHOD_ARG_DEFAULTS[param]))
+            sums.setdefault(run.env, {}).setdefault(value, []).append(cumulative_reward(run.rows))
+    if not sums:
+        sys.exit(f"error: --best-setting {name!r}: no runs of {name}")
+    best = {}
+    for env, by_value in sums.items():
+        value = max(sorted(by_value), key=lambda v: np.mean(by_value[v]))
+        best[env] = (value, float(np.mean(by_value[value])), len(by_value[value]))
+    return best
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("roots", nargs="+", help="folders searched recursively for run dirs")
@@ -278,6 +302,8 @@ def main() -> None:
     parser.add_argument("--methods", help="only these methods, in this order: adam,trac,l2init-5,...")
     parser.add_argument("--normalized", action="store_true",
                         help="also print the mean normalized reward (the paper's TRAC vs Mechanic table)")
+    parser.add_argument("--best-setting", metavar="METHOD",
+                        help="print only '<env> <value>' lines: the best value of METHOD's swept parameter per env")
     args = parser.parse_args()
     if not args.scale > 0:
         sys.exit(f"error: --scale must be positive, got {args.scale}")
@@ -285,6 +311,13 @@ def main() -> None:
     runs = load_runs(args.roots, args.include_incomplete, custom)
     if not runs:
         sys.exit("error: no runs to aggregate under " + ", ".join(args.roots))
+    if args.best_setting:
+        best = best_settings(runs, args.best_setting)
+        for env in ordered_envs([run for run in runs if run.env in best]):
+            value, mean, seeds = best[env]
+            print(f"{env} {value:g}")
+            note(f"{env}: {args.best_setting} at {value:g} has the highest mean cumulative reward, {mean:.2f} over {seeds} seed(s)")
+        return
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
     groups = group_runs(runs)
     print(table1(runs, groups, methods, args.scale, args.decimals, args.ours, args.baseline))

@@ -18,7 +18,10 @@ $S --envs CartPole-v1 --out results/control-gravity --methods adam,trac --seeds 
 $S --envs CartPole-v1 $OUT --methods l2init --l2-init-coef 0.001 --seeds 1-5
 $S --envs LunarLander-v3 $OUT --methods l2init --l2-init-coef 50 --seeds 1-5
 $S --envs Acrobot-v1 $OUT --methods l2init --l2-init-coef 0.01 --seeds 1-5
-# The paper's AdamW weight-decay sweep, 2 seeds each; then the best per env at seeds 3-5 by hand.
+# The paper's AdamW weight-decay sweep, 2 seeds each; then each env's best weight decay at 5 seeds.
 for wd in 0.0001 0.001 0.01 0.1 1 5 10 15 50; do
     $S $ALL $OUT --methods adamw --weight-decay $wd --seeds 1-2
+done
+.venv/bin/python experiments/aggregate.py results/control --best-setting adamw | while read -r env wd; do
+    $S --envs "$env" $OUT --methods adamw --weight-decay "$wd" --seeds 1-5 < /dev/null
 done
