@@ -27,8 +27,10 @@ from aggregate import (carried_returns, cumulative_reward, group_runs, keep_meth
 from sweep import METHODS, parse_method_specs  # noqa: E402
 
 # One colour per method in every figure: the table's methods in a fixed order of a qualitative
-# palette; any other method (an l2init-<lambda>, a custom one) by its name's place after them.
-PALETTE = [plt.get_cmap("tab20")(i) for i in (6, 0, 4, 2, 8, 10, 12, 14, 16, 18, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19)]
+# palette (trac_layernorm black, not a pale trac blue that its band would hide); any other method
+# (an l2init-<lambda>, a custom one) by its name's place after them.
+PALETTE = [plt.get_cmap("tab20")(i) for i in (6, 0, 4, 2, 8, 10, 12, 14, 16, 18)] + [(0.0, 0.0, 0.0, 1.0)] + [
+    plt.get_cmap("tab20")(i) for i in (3, 5, 7, 9, 11, 13, 15, 17, 19)]
 
 
 def method_colour(method: str, methods: list):
