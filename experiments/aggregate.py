@@ -270,9 +270,9 @@ def best_settings(runs: list, name: str) -> dict:
     """{env: (value, mean cumulative reward, seeds)}: for a method with a swept parameter (adamw's
     weight decay, l2init's lambda), the value whose runs have the highest mean cumulative reward in
     each env (ties: the smallest value)."""
-    param = next((placeholder(f) for f in shlex.split(METHODS.get(name, "")) if placeholder(f)), None)
+    swept = {method: arg for method, flags in METHODS.items() for arg in map(placeholder, shlex.split(flags)) if arg}
+    param = swept.get(name)
     if param is None:
-        swept = [m for m, flags in METHODS.items() if any(placeholder(f) for f in shlex.split(flags))]
         sys.exit(f"error: --best-setting {name!r}: not a method with a swept parameter ({', '.join(swept)})")
     sums = {}
     for run in runs:
