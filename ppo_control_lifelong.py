@@ -138,8 +138,9 @@ ENV_IDS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
 HIDDEN_WIDTH = 128
 NUM_HIDDEN_LAYERS = 3
 CARTPOLE_GRAVITY = 9.8
-# Our choice for the appendix's gravity shift (its code is not public): odd tasks multiply the
-# default gravity by 10, even tasks divide it by 10, each then scaled by 1 + 0.1 * Normal(0, 1).
+# Our choice for the appendix's gravity shift (its code is not public): task 0 keeps the default
+# gravity, tasks 1, 3, ... (0-based) multiply it by 10 and tasks 2, 4, ... divide it by 10, each
+# then scaled by 1 + 0.1 * Normal(0, 1).
 GRAVITY_FACTORS = (10.0, 0.1)
 GRAVITY_NOISE = 0.1
 
