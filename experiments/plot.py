@@ -14,6 +14,7 @@ moving average) before the mean over seeds. A method has the same colour in ever
 import argparse
 import math
 import os
+import shlex
 import sys
 
 import matplotlib
@@ -24,7 +25,7 @@ import numpy as np  # noqa: E402
 
 from aggregate import (carried_returns, cumulative_reward, group_runs, keep_methods, load_runs,  # noqa: E402
                        normalized_scores, ordered_envs, ordered_methods)
-from sweep import METHODS, parse_method_specs  # noqa: E402
+from sweep import METHOD_PARAMETERS, METHODS, parse_method_specs, placeholder  # noqa: E402
 
 # One colour per method in every figure: the table's methods in a fixed order of a qualitative
 # palette (trac_layernorm black, not a pale trac blue that its band would hide); any other method
@@ -39,6 +40,23 @@ def method_colour(method: str, methods: list):
         return PALETTE[table.index(method) % len(PALETTE)]
     others = sorted(m for m in methods if m not in table)
     return PALETTE[(len(table) + others.index(method)) % len(PALETTE)]
+
+
+SWEPT_NAMES = {"weight_decay": "wd", "l2_init_coef": "λ"}
+
+
+def swept_setting(method: str):
+    """(table method, "wd=0.1") for a run of a method with a swept parameter (adamw, adamw-0.1,
+    l2init-5; the bare name is the sweep's default value), else None. In a bar chart a sweep's bars
+    share the family's colour and are labelled by their value."""
+    family, _, written = method.partition("-")
+    for arg in filter(None, map(placeholder, shlex.split(METHODS.get(family, "")))):
+        try:
+            value = float(written) if written else METHOD_PARAMETERS[arg]
+        except ValueError:
+            return None
+        return family, f"{SWEPT_NAMES.get(arg, arg)}={value:g}"
+    return None
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:
@@ -145,9 +163,11 @@ def plot_bars(groups: dict, envs: list, methods: list, score: str, path: str) ->
             values = {m: [cumulative_reward(run.rows) for run in groups[(env, m)]] for m in present}
         means = [np.mean(values[m]) for m in present]
         errors = [np.std(values[m], ddof=1) / math.sqrt(len(values[m])) if len(values[m]) > 1 else 0 for m in present]
-        ax.bar(range(len(present)), means, yerr=errors, capsize=3, color=[method_colour(m, methods) for m in present])
-        ax.set_xticks(range(len(present)), [f"{m}\n(n={len(values[m])})" for m in present], fontsize="small",
-                      rotation=30 if len(present) > 4 else 0)
+        settings = {m: swept_setting(m) for m in present}
+        colours = [method_colour(settings[m][0] if settings[m] else m, methods) for m in present]
+        ax.bar(range(len(present)), means, yerr=errors, capsize=3, color=colours)
+        labels = [f"{settings[m][1] if settings[m] else m}\n(n={len(values[m])})" for m in present]
+        ax.set_xticks(range(len(present)), labels, fontsize="small", rotation=30 if len(present) > 4 else 0)
         ax.set(title=env, ylabel="normalized reward" if score == "normalized" else "cumulative reward")
     figure.tight_layout()
     figure.savefig(path, dpi=110)

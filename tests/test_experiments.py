@@ -292,6 +292,11 @@ def test_plots_are_pngs(hand_made_runs, tmp_path):
     # A method keeps its colour whatever else is plotted beside it.
     assert plot.method_colour("trac", ["adam", "trac"]) == plot.method_colour("trac", ["trac", "crelu", "l2init-5"])
     assert len({plot.method_colour(m, list(sweep.METHODS)) for m in sweep.METHODS}) == len(sweep.METHODS)
+    # A sweep's bars share the family's colour and are labelled by value, the default one included.
+    assert plot.swept_setting("adamw-0.1") == ("adamw", "wd=0.1") and plot.swept_setting("adamw") == ("adamw", "wd=0.01")
+    assert plot.swept_setting("l2init-5") == ("l2init", "λ=5") and plot.swept_setting("l2init") == ("l2init", "λ=1")
+    assert plot.swept_setting("trac") is None and plot.swept_setting("adam") is None
+    assert plot.swept_setting("l2init-big") is None and plot.swept_setting("my-method") is None
     result = tool("plot.py", hand_made_runs, "--out", tmp_path / "plots", "--bars", "normalized",
                   "--methods", "adam,trac", "--name", "claim")
     assert (tmp_path / "plots" / "claim-bars.png").read_bytes()[:4] == b"\x89PNG"
