@@ -93,10 +93,10 @@ def draw_task_boundaries(ax, groups: dict, env: str, methods: list) -> None:
     top.tick_params(length=0)
 
 
-def panels(num_envs: int, title: str):
+def panels(num_envs: int, title: str, width: float = 5.5):
     columns = min(3, num_envs)
     rows = math.ceil(num_envs / columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(5.5 * columns, 3.8 * rows), squeeze=False)
+    figure, axes = plt.subplots(rows, columns, figsize=(width * columns, 3.8 * rows), squeeze=False)
     for ax in axes.flat[num_envs:]:
         ax.set_visible(False)
     figure.suptitle(title, fontsize="medium")
@@ -153,8 +153,9 @@ def plot_scale(groups: dict, envs: list, methods: list, path: str) -> bool:
 def plot_bars(groups: dict, envs: list, methods: list, score: str, path: str) -> None:
     """One bar per method and env: the mean over seeds of the cumulative reward or of the mean
     normalized reward (aggregate.py --normalized), with the standard error as error bar."""
+    # Wider panels for a sweep's many bars, so that their labels do not overlap.
     figure, axes = panels(len(envs), ("Mean normalized reward" if score == "normalized" else "Cumulative reward")
-                          + ", mean ± SE over seeds")
+                          + ", mean ± SE over seeds", width=max(5.5, 0.6 * len(methods)))
     for ax, env in zip(axes, envs):
         present = [m for m in methods if (env, m) in groups]
         if score == "normalized":
@@ -166,8 +167,11 @@ def plot_bars(groups: dict, envs: list, methods: list, score: str, path: str) ->
         settings = {m: swept_setting(m) for m in present}
         colours = [method_colour(settings[m][0] if settings[m] else m, methods) for m in present]
         ax.bar(range(len(present)), means, yerr=errors, capsize=3, color=colours)
-        labels = [f"{settings[m][1] if settings[m] else m}\n(n={len(values[m])})" for m in present]
-        ax.set_xticks(range(len(present)), labels, fontsize="small", rotation=30 if len(present) > 4 else 0)
+        slanted = len(present) > 4
+        labels = [f"{settings[m][1] if settings[m] else m}{' ' if slanted else chr(10)}(n={len(values[m])})"
+                  for m in present]
+        ax.set_xticks(range(len(present)), labels, fontsize="small", rotation=45 if slanted else 0,
+                      ha="right" if slanted else "center", rotation_mode="anchor")
         ax.set(title=env, ylabel="normalized reward" if score == "normalized" else "cumulative reward")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
