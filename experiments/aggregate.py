@@ -269,22 +269,28 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
 def best_settings(runs: list, name: str) -> dict:
     """{env: (value, mean cumulative reward, seeds)}: for a method with a swept parameter (adamw's
     weight decay, l2init's lambda), the value whose runs have the highest mean cumulative reward in
-    each env (ties: the smallest value)."""
+    each env (ties: the smallest value), on the seeds that every value of that env has. So the
+    pick is the sweep's and stays put once the winner has been rerun at more seeds."""
     swept = {method: arg for method, flags in METHODS.items() for arg in map(placeholder, shlex.split(flags)) if arg}
     param = swept.get(name)
     if param is None:
         sys.exit(f"error: --best-setting {name!r}: not a method with a swept parameter ({', '.join(swept)})")
-    sums = {}
+    rewards = {}
     for run in runs:
         if run.method == name or run.method.startswith(name + "-"):
             value = float(run.summary["args"].get(param, METHOD_ARG_DEFAULTS[param]))
-            sums.setdefault(run.env, {}).setdefault(value, []).append(cumulative_reward(run.rows))
-    if not sums:
+            seed = run.summary["args"].get("seed")
+            rewards.setdefault(run.env, {}).setdefault(value, {})[seed] = cumulative_reward(run.rows)
+    if not rewards:
         sys.exit(f"error: --best-setting {name!r}: no runs of {name}")
     best = {}
-    for env, by_value in sums.items():
-        value = max(sorted(by_value), key=lambda v: np.mean(by_value[v]))
-        best[env] = (value, float(np.mean(by_value[value])), len(by_value[value]))
+    for env, by_value in rewards.items():
+        seeds = sorted(set.intersection(*(set(by_seed) for by_seed in by_value.values())), key=str)
+        if not seeds:
+            sys.exit(f"error: --best-setting {name!r}: no seed that every value of {env} has")
+        means = {value: float(np.mean([by_seed[seed] for seed in seeds])) for value, by_seed in by_value.items()}
+        value = max(sorted(means), key=means.get)
+        best[env] = (value, means[value], seeds)
     return best
 
 
@@ -316,7 +322,8 @@ def main() -> None:
         for env in ordered_envs([run for run in runs if run.env in best]):
             value, mean, seeds = best[env]
             print(f"{env} {value:g}")
-            note(f"{env}: {args.best_setting} at {value:g} has the highest mean cumulative reward, {mean:.2f} over {seeds} seed(s)")
+            note(f"{env}: {args.best_setting} at {value:g} has the highest mean cumulative reward, {mean:.2f} on "
+                 f"seed(s) {', '.join(map(str, seeds))}, those that every value has")
         return
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
     groups = group_runs(runs)

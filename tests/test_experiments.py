@@ -226,16 +226,23 @@ def test_normalized_reward_table_by_hand(hand_made_runs):
 
 
 def test_best_setting_is_the_highest_mean_per_env(tmp_path):
-    # Cumulative rewards: CartPole wd 0.01 (the sweep's default, named plain adamw) 120 on average,
-    # wd 5 150; Acrobot wd 0.01 -300, wd 5 -390. A better adam run is not of the family.
+    # Cumulative rewards on the seeds every value has (1 and 2): CartPole wd 0.01 (the sweep's
+    # default, named plain adamw) 120 on average, wd 5 150; Acrobot wd 0.01 -300, wd 5 -390. CartPole
+    # wd 5 rerun at seeds 3-5 falls to 60 over its 5 seeds, and stays the pick; Acrobot wd 15 has seed 1
+    # only, so Acrobot is judged on seed 1. A better adam run is not of the family.
     for env, wd, seed, returns in [("CartPole-v1", 0.01, 1, [10] * 6), ("CartPole-v1", 0.01, 2, [30] * 6),
-                                   ("CartPole-v1", 5, 1, [25] * 6), ("Acrobot-v1", 0.01, 1, [-50] * 6),
-                                   ("Acrobot-v1", 5, 1, [-60] * 6), ("Acrobot-v1", 5, 2, [-70] * 6)]:
+                                   ("CartPole-v1", 5, 1, [25] * 6), ("CartPole-v1", 5, 2, [25] * 6),
+                                   *[("CartPole-v1", 5, seed, [0] * 6) for seed in (3, 4, 5)],
+                                   ("Acrobot-v1", 0.01, 1, [-50] * 6), ("Acrobot-v1", 0.01, 2, [-90] * 6),
+                                   ("Acrobot-v1", 5, 1, [-60] * 6), ("Acrobot-v1", 5, 2, [-10] * 6),
+                                   ("Acrobot-v1", 15, 1, [-70] * 6)]:
         write_run(tmp_path / "runs", env, {"optimizer": "adam", "weight_decay": wd}, seed, returns)
     write_run(tmp_path / "runs", "CartPole-v1", ADAM, 1, [400] * 6)
     result = tool("aggregate.py", tmp_path / "runs", "--best-setting", "adamw")
     assert result.stdout.split("\n") == ["Acrobot-v1 0.01", "CartPole-v1 5", ""]
-    assert "CartPole-v1: adamw at 5 has the highest mean cumulative reward, 150.00 over 1 seed(s)" in result.stderr
+    assert ("CartPole-v1: adamw at 5 has the highest mean cumulative reward, 150.00 on seed(s) 1, 2, "
+            "those that every value has") in result.stderr
+    assert "Acrobot-v1: adamw at 0.01 has the highest mean cumulative reward, -300.00 on seed(s) 1," in result.stderr
     refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac", expect_rc=1)
     assert refused.stderr.strip() == "error: --best-setting 'trac': not a method with a swept parameter (l2init, adamw)"
 
