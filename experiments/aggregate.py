@@ -285,7 +285,7 @@ def best_settings(runs: list, name: str) -> dict:
         sys.exit(f"error: --best-setting {name!r}: no runs of {name}")
     best = {}
     for env, by_value in rewards.items():
-        seeds = sorted(set.intersection(*(set(by_seed) for by_seed in by_value.values())), key=str)
+        seeds = sorted(set.intersection(*(set(by_seed) for by_seed in by_value.values())))
         if not seeds:
             sys.exit(f"error: --best-setting {name!r}: no seed that every value of {env} has")
         means = {value: float(np.mean([by_seed[seed] for seed in seeds])) for value, by_seed in by_value.items()}
