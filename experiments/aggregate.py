@@ -16,14 +16,13 @@ import gzip
 import json
 import math
 import os
-import shlex
 import sys
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import stats
 
-from sweep import METHOD_ARG_DEFAULTS, METHODS, env_label, method_of, parse_method_specs, placeholder, suite_of
+from sweep import METHOD_ARG_DEFAULTS, METHODS, env_label, method_of, parse_method_specs, suite_of, swept_parameter
 
 SUITE_ORDER = ("control", "procgen", "atari")
 
@@ -271,9 +270,9 @@ def best_settings(runs: list, name: str) -> dict:
     weight decay, l2init's lambda), the value whose runs have the highest mean cumulative reward in
     each env (ties: the smallest value), on the seeds that every value of that env has. So the
     pick is the sweep's and stays put once the winner has been rerun at more seeds."""
-    swept = {method: arg for method, flags in METHODS.items() for arg in map(placeholder, shlex.split(flags)) if arg}
-    param = swept.get(name)
+    param = swept_parameter(name)
     if param is None:
+        swept = [method for method in METHODS if swept_parameter(method)]
         sys.exit(f"error: --best-setting {name!r}: not a method with a swept parameter ({', '.join(swept)})")
     rewards = {}
     for run in runs:

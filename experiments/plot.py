@@ -14,7 +14,6 @@ moving average) before the mean over seeds. A method has the same colour in ever
 import argparse
 import math
 import os
-import shlex
 import sys
 
 import matplotlib
@@ -25,7 +24,7 @@ import numpy as np  # noqa: E402
 
 from aggregate import (carried_returns, cumulative_reward, group_runs, keep_methods, load_runs,  # noqa: E402
                        normalized_scores, ordered_envs, ordered_methods)
-from sweep import METHOD_PARAMETERS, METHODS, parse_method_specs, placeholder  # noqa: E402
+from sweep import METHOD_PARAMETERS, METHODS, parse_method_specs, swept_parameter  # noqa: E402
 
 # One colour per method in every figure: the table's methods in a fixed order of a qualitative
 # palette (trac_layernorm black, not a pale trac blue that its band would hide); any other method
@@ -50,13 +49,14 @@ def swept_setting(method: str):
     l2init-5; the bare name is the sweep's default value), else None. In a bar chart a sweep's bars
     share the family's colour and are labelled by their value."""
     family, _, written = method.partition("-")
-    for arg in filter(None, map(placeholder, shlex.split(METHODS.get(family, "")))):
-        try:
-            value = float(written) if written else METHOD_PARAMETERS[arg]
-        except ValueError:
-            return None
-        return family, f"{SWEPT_NAMES.get(arg, arg)}={value:g}"
-    return None
+    arg = swept_parameter(family)
+    if arg is None:
+        return None
+    try:
+        value = float(written) if written else METHOD_PARAMETERS[arg]
+    except ValueError:
+        return None
+    return family, f"{SWEPT_NAMES.get(arg, arg)}={value:g}"
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:

@@ -105,6 +105,11 @@ def placeholder(flag: str):
     return arg if arg in METHOD_PARAMETERS else None
 
 
+def swept_parameter(method: str):
+    """The arg a table method's placeholder sweeps (adamw: weight_decay), or None."""
+    return next(filter(None, map(placeholder, shlex.split(METHODS.get(method, "")))), None)
+
+
 def fill_placeholders(flags: str, parameters: dict) -> list:
     return [str(parameters[placeholder(f)]) if placeholder(f) else f for f in shlex.split(flags)]
 
