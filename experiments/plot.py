@@ -103,6 +103,25 @@ def panels(num_envs: int, title: str, width: float = 5.5):
     return figure, list(axes.flat)
 
 
+def seeds_label(method: str, groups: dict, envs: list) -> str:
+    """"trac (n=3)", or "trac (n=3/2/–)" left to right over the panels when the seed counts differ."""
+    counts = [str(len(groups[(env, method)])) if (env, method) in groups else "–" for env in envs]
+    return f"{method} (n={counts[0] if len(set(counts)) == 1 else '/'.join(counts)})"
+
+
+def save_with_legend(figure, axes: list, envs: list, methods: list, groups: dict, path: str) -> None:
+    """One legend for the figure, below the panels, so that no panel's curves hide behind it (a method
+    has one colour in every panel)."""
+    lines = {line.get_label(): line for ax in axes for line in ax.get_lines()}  # each line is labelled by its method
+    shown = [method for method in methods if method in lines]
+    handles, labels = [lines[method] for method in shown], [seeds_label(method, groups, envs) for method in shown]
+    columns = max(1, min(len(labels), 6))
+    legend_rows = math.ceil(len(labels) / columns)
+    figure.legend(handles, labels, loc="lower center", ncol=columns, fontsize="small", frameon=False)
+    figure.tight_layout(rect=(0, (0.25 * legend_rows + 0.1) / figure.get_figheight(), 1, 1))
+    figure.savefig(path, dpi=110)
+
+
 def plot_returns(groups: dict, envs: list, methods: list, smooth: int, path: str) -> None:
     figure, axes = panels(len(envs), f"Episode return, mean ± SE over seeds ({smooth}-update average)")
     for ax, env in zip(axes, envs):
@@ -111,13 +130,11 @@ def plot_returns(groups: dict, envs: list, methods: list, smooth: int, path: str
             mean, se = mean_and_se([moving_average(carried_returns(run.rows), smooth) for run in runs])
             updates = np.arange(1, len(mean) + 1)
             colour = method_colour(method, methods)
-            ax.plot(updates, mean, label=f"{method} (n={len(runs)})", linewidth=1.2, color=colour)
+            ax.plot(updates, mean, label=method, linewidth=1.2, color=colour)
             ax.fill_between(updates, mean - se, mean + se, color=colour, alpha=0.25, linewidth=0)
         draw_task_boundaries(ax, groups, env, methods)
         ax.set(title=env, xlabel="update", ylabel="episode return")
-        ax.legend(fontsize="small")
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
+    save_with_legend(figure, axes, envs, methods, groups, path)
     plt.close(figure)
 
 
@@ -135,17 +152,14 @@ def plot_scale(groups: dict, envs: list, methods: list, path: str) -> bool:
             mean, _ = mean_and_se(curves)  # NaN where no seed has S yet (warm start)
             with np.errstate(invalid="ignore"):
                 positive = np.where(mean > 0, mean, np.nan)
-            ax.plot(np.arange(1, len(mean) + 1), positive, label=f"{method} (n={len(runs)})",
-                    color=method_colour(method, methods))
+            ax.plot(np.arange(1, len(mean) + 1), positive, label=method, color=method_colour(method, methods))
             plotted = True
         if ax.lines:
             draw_task_boundaries(ax, groups, env, methods)
             ax.set_yscale("log")
-            ax.legend(fontsize="small")
         ax.set(title=env, xlabel="update", ylabel="S")
     if plotted:
-        figure.tight_layout()
-        figure.savefig(path, dpi=110)
+        save_with_legend(figure, axes, envs, methods, groups, path)
     plt.close(figure)
     return plotted
 

@@ -299,6 +299,11 @@ def test_plots_are_pngs(hand_made_runs, tmp_path):
     # A method keeps its colour whatever else is plotted beside it.
     assert plot.method_colour("trac", ["adam", "trac"]) == plot.method_colour("trac", ["trac", "crelu", "l2init-5"])
     assert len({plot.method_colour(m, list(sweep.METHODS)) for m in sweep.METHODS}) == len(sweep.METHODS)
+    # The figure's one legend gives each method's seeds, per panel where they differ.
+    groups = {("A", "adam"): [1, 2, 3], ("B", "adam"): [1, 2, 3], ("A", "trac"): [1, 2], ("B", "trac"): [1, 2, 3]}
+    assert plot.seeds_label("adam", groups, ["A", "B"]) == "adam (n=3)"
+    assert plot.seeds_label("trac", groups, ["A", "B"]) == "trac (n=2/3)"
+    assert plot.seeds_label("trac", groups, ["A", "B", "C"]) == "trac (n=2/3/–)"
     # A sweep's bars share the family's colour and are labelled by value, the default one included.
     assert plot.swept_setting("adamw-0.1") == ("adamw", "wd=0.1") and plot.swept_setting("adamw") == ("adamw", "wd=0.01")
     assert plot.swept_setting("l2init-5") == ("l2init", "λ=5") and plot.swept_setting("l2init") == ("l2init", "λ=1")
