@@ -118,6 +118,7 @@ def save_with_legend(figure, axes: list, envs: list, methods: list, groups: dict
     columns = max(1, min(len(labels), 6))
     legend_rows = math.ceil(len(labels) / columns)
     figure.legend(handles, labels, loc="lower center", ncol=columns, fontsize="small", frameon=False)
+    # Keep the legend's strip free: about 0.25 inch a row of small text plus a margin, as a fraction of the height.
     figure.tight_layout(rect=(0, (0.25 * legend_rows + 0.1) / figure.get_figheight(), 1, 1))
     figure.savefig(path, dpi=110)
 
