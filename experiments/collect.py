@@ -4,8 +4,10 @@ gzipped, and the sweep's recorded command, with every path made relative to the 
     python experiments/collect.py runs/control results/control
 
 A run dir <src>/<env>/<method>/seed<k> becomes <dst>/<env>/<method>/seed<k>; runs that did not
-complete are left out. The copies hold no path of this machine, so a later
-`sweep.py --out <dst>` with the same grid skips them as completed and runs only the rest.
+complete are left out, and so are copies already collected (a sweep folder seeded with the results
+tree holds them, with metrics.jsonl.gz in place of metrics.jsonl). The copies hold no path of this
+machine, so a later `sweep.py --out <dst>` with the same grid skips them as completed and runs only
+the rest.
 """
 
 import argparse
@@ -16,16 +18,18 @@ import shutil
 import sys
 
 
-def collected(src_dir: str, dst_dir: str) -> bool:
-    """Copy one run dir if it completed; True if it did."""
+def collect(src_dir: str, dst_dir: str) -> str:
+    """Copy one run dir if it completed; say which it was: "copied", "already collected", "incomplete"."""
     try:
         with open(os.path.join(src_dir, "summary.json")) as f:
             summary = json.load(f)
     except (OSError, ValueError):
-        return False
+        return "incomplete"
     metrics = os.path.join(src_dir, "metrics.jsonl")
+    if summary.get("completed") and not os.path.isfile(metrics) and os.path.isfile(metrics + ".gz"):
+        return "already collected"
     if not summary.get("completed") or not os.path.isfile(metrics):
-        return False
+        return "incomplete"
     os.makedirs(dst_dir, exist_ok=True)
     summary["args"] = {**summary["args"], "run_dir": dst_dir, "resume": None}
     with open(os.path.join(dst_dir, "summary.json"), "w") as f:
@@ -42,7 +46,7 @@ def collected(src_dir: str, dst_dir: str) -> bool:
             flags[flags.index("--run-dir") + 1] = dst_dir
         with open(os.path.join(dst_dir, "sweep_command.json"), "w") as f:
             json.dump({"command": ["python", os.path.basename(command[1]), *flags]}, f)
-    return True
+    return "copied"
 
 
 def main() -> int:
@@ -52,15 +56,13 @@ def main() -> int:
     args = parser.parse_args()
     if not os.path.isdir(args.src):
         sys.exit(f"error: {args.src} is not a folder")
-    count = skipped = 0
+    counts = {"copied": 0, "already collected": 0, "incomplete": 0}
     for path, dirs, files in sorted(os.walk(args.src)):
         dirs.sort()
         if "summary.json" in files:
-            if collected(path, os.path.join(args.dst, os.path.relpath(path, args.src))):
-                count += 1
-            else:
-                skipped += 1
-    print(f"collect: {count} completed runs copied into {args.dst}; {skipped} not completed, left out")
+            counts[collect(path, os.path.join(args.dst, os.path.relpath(path, args.src)))] += 1
+    print(f"collect: {counts['copied']} completed runs copied into {args.dst}; "
+          f"{counts['already collected']} already collected and {counts['incomplete']} not completed, left out")
     return 0
 
 

@@ -420,6 +420,10 @@ def test_sweep_records_commands_and_refuses_to_reuse_runs_made_with_other_flags(
     command = json.loads(open(os.path.join(copy, "sweep_command.json")).read())["command"]
     assert command[:2] == ["python", "ppo_control_lifelong.py"] and not any(part.startswith("/") for part in command)
     assert aggregate.read_metrics(os.path.join(copy, "metrics.jsonl.gz")) == read_metrics(run_dir)
+    # Collecting a folder that holds the copy (a sweep folder seeded with the results) copies nothing anew.
+    recollected = tool("collect.py", os.path.join(REPO, results), tmp_path / "again").stdout
+    assert "0 completed runs copied" in recollected and "1 already collected and 0 not completed" in recollected
+    assert not (tmp_path / "again").exists()
     over_copy = [f if f != str(out) else results for f in map(str, short)]
     assert "1 completed (skipped)" in tool("sweep.py", *over_copy, "--", *other).stdout
     # A run that fails on a bad flag shows tyro's message, not its box.
