@@ -5,21 +5,23 @@ gzipped, and the sweep's recorded command, with every path made relative to the 
 
 A run dir <src>/<env>/<method>/seed<k> becomes <dst>/<env>/<method>/seed<k>; runs that did not
 complete are left out, and so are copies already collected (a sweep folder seeded with the results
-tree holds them, with metrics.jsonl.gz in place of metrics.jsonl). The copies hold no path of this
-machine, so a later `sweep.py --out <dst>` with the same grid skips them as completed and runs only
-the rest.
+tree holds them, with metrics.jsonl.gz in place of metrics.jsonl). A run whose copy in <dst> already
+has the same bytes is counted apart and not rewritten, so the count of copies says what is new or
+changed. The copies hold no path of this machine, so a later `sweep.py --out <dst>` with the same
+grid skips them as completed and runs only the rest.
 """
 
 import argparse
 import gzip
+import io
 import json
 import os
-import shutil
 import sys
 
 
 def collect(src_dir: str, dst_dir: str) -> str:
-    """Copy one run dir if it completed; say which it was: "copied", "already collected", "incomplete"."""
+    """Copy one run dir if it completed; say which it was: "copied", "unchanged" (<dst> already holds the
+    same bytes), "already collected", "incomplete"."""
     try:
         with open(os.path.join(src_dir, "summary.json")) as f:
             summary = json.load(f)
@@ -30,13 +32,12 @@ def collect(src_dir: str, dst_dir: str) -> str:
         return "already collected"
     if not summary.get("completed") or not os.path.isfile(metrics):
         return "incomplete"
-    os.makedirs(dst_dir, exist_ok=True)
     summary["args"] = {**summary["args"], "run_dir": dst_dir, "resume": None}
-    with open(os.path.join(dst_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
-    with open(metrics, "rb") as raw, open(os.path.join(dst_dir, "metrics.jsonl.gz"), "wb") as out:
-        with gzip.GzipFile(fileobj=out, mode="wb", mtime=0) as packed:  # mtime 0: the same bytes every time
-            shutil.copyfileobj(raw, packed)
+    files = {"summary.json": json.dumps(summary, indent=2).encode()}
+    packed = io.BytesIO()
+    with open(metrics, "rb") as raw, gzip.GzipFile("metrics.jsonl.gz", "wb", fileobj=packed, mtime=0) as out:
+        out.write(raw.read())  # mtime 0: the same bytes every time
+    files["metrics.jsonl.gz"] = packed.getvalue()
     command_path = os.path.join(src_dir, "sweep_command.json")
     if os.path.isfile(command_path):
         with open(command_path) as f:
@@ -44,9 +45,22 @@ def collect(src_dir: str, dst_dir: str) -> str:
         flags = command[2:]
         if "--run-dir" in flags:
             flags[flags.index("--run-dir") + 1] = dst_dir
-        with open(os.path.join(dst_dir, "sweep_command.json"), "w") as f:
-            json.dump({"command": ["python", os.path.basename(command[1]), *flags]}, f)
+        files["sweep_command.json"] = json.dumps({"command": ["python", os.path.basename(command[1]), *flags]}).encode()
+    if all(read_bytes(os.path.join(dst_dir, name)) == data for name, data in files.items()):
+        return "unchanged"
+    os.makedirs(dst_dir, exist_ok=True)
+    for name, data in files.items():
+        with open(os.path.join(dst_dir, name), "wb") as f:
+            f.write(data)
     return "copied"
+
+
+def read_bytes(path: str) -> bytes | None:
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError:
+        return None
 
 
 def main() -> int:
@@ -56,13 +70,14 @@ def main() -> int:
     args = parser.parse_args()
     if not os.path.isdir(args.src):
         sys.exit(f"error: {args.src} is not a folder")
-    counts = {"copied": 0, "already collected": 0, "incomplete": 0}
+    counts = {"copied": 0, "unchanged": 0, "already collected": 0, "incomplete": 0}
     for path, dirs, files in sorted(os.walk(args.src)):
         dirs.sort()
         if "summary.json" in files:
             counts[collect(path, os.path.join(args.dst, os.path.relpath(path, args.src)))] += 1
-    print(f"collect: {counts['copied']} completed runs copied into {args.dst}; "
-          f"{counts['already collected']} already collected and {counts['incomplete']} not completed, left out")
+    print(f"collect: {counts['copied']} completed runs copied into {args.dst}; {counts['unchanged']} already there "
+          f"unchanged, {counts['already collected']} already collected and {counts['incomplete']} not completed, "
+          "left out")
     return 0
 
 

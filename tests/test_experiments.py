@@ -420,6 +420,12 @@ def test_sweep_records_commands_and_refuses_to_reuse_runs_made_with_other_flags(
     command = json.loads(open(os.path.join(copy, "sweep_command.json")).read())["command"]
     assert command[:2] == ["python", "ppo_control_lifelong.py"] and not any(part.startswith("/") for part in command)
     assert aggregate.read_metrics(os.path.join(copy, "metrics.jsonl.gz")) == read_metrics(run_dir)
+    # Collecting the same sweep again finds the same bytes there: it neither counts nor rewrites them.
+    for name in os.listdir(copy):
+        os.utime(os.path.join(copy, name), ns=(0, 0))  # a rewrite would give it a new mtime
+    again = tool("collect.py", out, results).stdout
+    assert "0 completed runs copied" in again and "1 already there unchanged" in again
+    assert [os.stat(os.path.join(copy, name)).st_mtime_ns for name in os.listdir(copy)] == [0, 0, 0]
     # Collecting a folder that holds the copy (a sweep folder seeded with the results) copies nothing anew.
     recollected = tool("collect.py", os.path.join(REPO, results), tmp_path / "again").stdout
     assert "0 completed runs copied" in recollected and "1 already collected and 0 not completed" in recollected
