@@ -154,7 +154,7 @@ GRAVITY_NOISE = 0.1
 
 def validate_args(args: Args) -> dict:
     """Refuse, in one line, flags that cannot make a run (nothing has started yet); return the memory that
-    the sizes need, {the flags behind it: (host bytes, device bytes)}, for check_args to compare."""
+    the sizes need, {the flags behind it: bytes}, for check_args to compare with the machine's."""
     if args.env_id not in ENV_IDS:
         refuse(f"unknown --env-id {args.env_id!r}; choose one of {', '.join(ENV_IDS)}")
     for name in ("num_tasks", "updates_per_task", "num_envs", "max_episode_steps", "minibatch_size", "update_epochs"):
@@ -181,9 +181,9 @@ def validate_args(args: Args) -> dict:
     # A LunarLander env with its Box2D world holds about 100 KiB (CartPole and Acrobot 3-4 KiB); a rollout
     # row of one env about 100 bytes, kept several times over by the update; a task's offsets and counters 1 KiB.
     horizon, horizon_flag = (args.num_steps, "--num-steps") if args.num_steps else (args.max_episode_steps, "--max-episode-steps")
-    return {f"--num-envs {args.num_envs}": (args.num_envs * 200 * 2**10, 0),
-            f"--num-envs {args.num_envs} x {horizon_flag} {horizon}": (0, args.num_envs * horizon * 1000),
-            f"--num-tasks {args.num_tasks}": (args.num_tasks * 2**10, 0)}
+    return {f"--num-envs {args.num_envs}": args.num_envs * 200 * 2**10,
+            f"--num-envs {args.num_envs} x {horizon_flag} {horizon}": args.num_envs * horizon * 1000,
+            f"--num-tasks {args.num_tasks}": args.num_tasks * 2**10}
 
 
 def draw_task_shifts(args: Args, obs_dim: int):
@@ -361,34 +361,30 @@ def refuse(message: str) -> None:
 
 
 def check_args(args) -> None:
-    """Refuse non-finite numbers, seeds numpy cannot take, what validate_args(args) refuses, and sizes whose
-    memory, {the flags behind it: (host bytes, device bytes)} as validate_args returns it, is more than the
-    machine has (device bytes are on the GPU if the run uses one)."""
+    """Refuse non-finite numbers, seeds numpy cannot take, what validate_args refuses, and sizes that need more
+    memory than the machine has: validate_args returns {the flags behind a size: its bytes}."""
     for name, value in dataclasses.asdict(args).items():
         if isinstance(value, float) and not math.isfinite(value):
             refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
     if not 0 <= args.seed < 2**32:
         refuse(f"--seed must be in [0, 2**32), got {args.seed}")
-    needs, gpu = validate_args(args), args.cuda and torch.cuda.is_available()
-    host, device = (sum(need[i] for need in needs.values()) for i in (0, 1))
-    sizes = {"GPU": (device, torch.cuda.mem_get_info()[1])} if gpu else {}
-    sizes["host"] = (host + (0 if gpu else device), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    for memory, (needed, size) in sizes.items():
-        if needed > size:
-            refuse(f"{max(needs, key=lambda flags: sum(needs[flags]))} needs about {needed / 2**30:.1f} GiB of "
-                   f"{memory} memory; this machine has {size / 2**30:.1f} GiB")
+    needs, memory = validate_args(args), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
+        memory = min(memory, torch.cuda.mem_get_info()[1])
+    if sum(needs.values()) > memory:
+        refuse(f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
+               f"machine has {memory / 2**30:.1f} GiB")
 
 
 def parse_cli():
-    """(args, checkpoint, kept metrics rows): the command line's flags, or for --resume the run's own flags
-    with those that may change, after every check that can refuse the run."""
+    """(args, checkpoint, the metrics rows to keep): the command line's flags, or with --resume the run's own."""
     args = tyro.cli(Args)
     if args.resume is None:
         check_args(args)
         if args.run_dir is not None and any(os.path.exists(os.path.join(args.run_dir, f)) for f in RUN_FILES):
             refuse(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir} or pick another --run-dir")
         return args, None, []
-    run_dir, path, checkpoint = args.resume, os.path.join(args.resume, "checkpoint.pt"), None
+    run_dir, checkpoint, path = args.resume, None, os.path.join(args.resume, "checkpoint.pt")
     if os.path.exists(path):
         try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
@@ -397,52 +393,44 @@ def parse_cli():
             checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
         if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
             refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
-    try:
+    try:  # killed before its first checkpoint, a run starts over with its summary's flags
         saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
         assert set(saved) == {field.name for field in dataclasses.fields(Args)}
     except (OSError, ValueError, KeyError, TypeError, AssertionError):
         refuse(f"--resume {run_dir}: no run of this version of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
-    saved = {**saved, "resume": run_dir, "run_dir": run_dir}
-    args = tyro.cli(Args, default=Args(**saved))  # the run's own flags, then the command line's
-    for name in sorted(set(saved) - set(SAFE_TO_CHANGE_ON_RESUME)):
+    args = tyro.cli(Args, default=Args(**{**saved, "resume": run_dir, "run_dir": run_dir}))  # then the command line's
+    for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
         if getattr(args, name) != saved[name]:
             refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}); only "
                    f"{', '.join('--' + n.replace('_', '-') for n in SAFE_TO_CHANGE_ON_RESUME)} may")
     check_args(args)
-    kept = []  # metrics rows 1..the checkpoint's update: a hard kill may have left later ones, or torn one
+    kept = []  # rows 1..the checkpoint's update: a hard kill may have left later ones, or torn the last one
     with contextlib.suppress(OSError, ValueError), open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        for line in itertools.islice(f, checkpoint["update"] if checkpoint else 0):
-            if not line.endswith("\n") or json.loads(line).get("update") != len(kept) + 1:
-                break
-            kept.append(line)
+        kept = [line for line in itertools.islice(f, checkpoint["update"] if checkpoint else 0) if line.endswith("\n")]
     if checkpoint and len(kept) < checkpoint["update"]:
         refuse(f"{run_dir}/metrics.jsonl has updates 1-{len(kept)} only, and the checkpoint is at update "
                f"{checkpoint['update']}: the run's metrics were lost; start it over in a new --run-dir")
     return args, checkpoint, kept
 
 
-class Run:
-    """The run's files and counters outside the PPO loop, as `with Run(...) as run:`. The loop calls
-    log_update() once per update (it checkpoints when due) and stops when stop_requested; leaving the
-    block writes the last checkpoint and summary.json (completed or not) whatever happened."""
+class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
+    """`with Run(...) as run:` around the loop, which calls run.log_update() once per update (it checkpoints when
+    due) and stops when run.stop_requested; leaving the block saves the last checkpoint and summary.json."""
 
     def __init__(self, args, checkpoint, kept_metrics: list, run_name: str, description: dict, total_updates: int):
-        """description: the summary's fields that name the run (env_id, num_tasks, the task length)."""
-        self.args, self.description, self.total_updates, self.state = args, description, total_updates, None
-        self.stats = checkpoint["stats"] if checkpoint else {
-            "updates": 0, "global_step": 0, "cumulative_reward": 0.0, "last_return": 0.0, "last_scale": None,
-            "task_return_sum": [0.0] * description["num_tasks"], "task_return_count": [0] * description["num_tasks"],
-            "wall_time_s": 0.0}
-        self.checkpointed = checkpoint["update"] if checkpoint else 0
+        # description: the summary's fields that name the run (env_id, num_tasks, the task length)
+        self.args, self.description, self.total_updates, self.state, self.wandb = args, description, total_updates, None, None
+        self.stats = checkpoint["stats"] if checkpoint else {"updates": 0, "global_step": 0, "cumulative_reward": 0.0,
+            "last_return": 0.0, "last_scale": None, "task_return_sum": [0.0] * description["num_tasks"],
+            "task_return_count": [0] * description["num_tasks"], "wall_time_s": 0.0}
+        self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
         git = [subprocess.run(["git", *command], cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True,
                               text=True).stdout.strip() if shutil.which("git") else ""
                for command in (["rev-parse", "HEAD"], ["status", "--porcelain", "--untracked-files=no"])]
         installed = {dist.metadata["Name"].lower(): dist.version for dist in importlib.metadata.distributions()}
         self.code = {"commit": git[0] or None, "clean": git[1] == "" if git[0] else None,  # which code made the run
                      "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
-        self.wandb, self.wandb_run_id = None, checkpoint.get("wandb_run_id") if checkpoint else None
         try:
-            made_dir = args.run_dir is None or not os.path.isdir(args.run_dir)
             if args.run_dir is None:  # a dir of its own, even for two identical commands in one second
                 os.makedirs("runs", exist_ok=True)
                 args.run_dir = tempfile.mkdtemp(prefix=run_name + "-", dir="runs")
@@ -453,20 +441,16 @@ class Run:
             if args.track:  # on to the run's own W&B run when resumed, or to the one that `wandb agent` names
                 import wandb
 
-                try:
+                try:  # before the run's files: a failed start leaves no run behind, and the same command then works
                     wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir, resume="allow",
                                config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(self.dir)),
                                id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
                 except Exception as error:  # no login, no network: W&B's own errors run over many lines
-                    if made_dir:  # leave nothing behind: the same command works after `wandb login`
-                        shutil.rmtree(self.dir, ignore_errors=True)
                     refuse(f"--track: W&B did not start ({type(error).__name__}: {str(error).splitlines()[0]}); "
                            "log in with `wandb login`, or set WANDB_MODE=offline")
                 self.wandb, self.wandb_run_id = wandb, wandb.run.id
-            with open(self.path["metrics.jsonl"] + ".tmp", "w") as f:
-                f.writelines(kept_metrics)  # the resumed run's rows up to its checkpoint, or none
-            os.replace(self.path["metrics.jsonl"] + ".tmp", self.path["metrics.jsonl"])
             self.metrics = open(self.path["metrics.jsonl"], "a")
+            self.metrics.truncate(sum(len(line.encode()) for line in kept_metrics))  # to the rows that parse_cli kept
             self.save(checkpoint=False, completed=False)
         except OSError as error:  # a run dir in use, a read-only or full disk, a path through a file
             refuse(f"{args.run_dir} is in use by another process" if isinstance(error, BlockingIOError) else
@@ -493,8 +477,8 @@ class Run:
             torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
 
     def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
-        """One metrics row: the update's counters, the mean return of the episodes that ended in its rollout
-        (None if none did) and the script's fields; the progress line; a checkpoint of state() when due."""
+        """A metrics row: counters, the mean return of the episodes that ended in the update's rollout (None if none
+        did) and the script's fields; the progress line; a checkpoint of state() when due."""
         stats, now, self.state = self.stats, time.time(), state
         episode_return = sum(episode_returns) / len(episode_returns) if episode_returns else None
         stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
@@ -508,8 +492,7 @@ class Run:
         sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
         row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task,
                "episode_return": episode_return, "episodes": len(episode_returns), "scale": scale, "sps": sps, **fields}
-        self.metrics.write(json.dumps(row) + "\n")
-        self.metrics.flush()
+        print(json.dumps(row), file=self.metrics, flush=True)
         if self.wandb is not None:
             self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
         if now - self.last_print >= 10 or stats["updates"] == self.total_updates:
@@ -522,8 +505,8 @@ class Run:
             self.save(checkpoint=True, completed=False)
 
     def save(self, checkpoint: bool, completed: bool) -> None:
-        """summary.json, after a checkpoint (the script's state, the counters, the args, torch's generators)
-        if asked; each written to a .tmp file, then renamed over the last one."""
+        """summary.json, after a checkpoint of the script's state, the counters, the args and torch's generators if
+        asked; each written to a .tmp file, then renamed over the last one."""
         stats = self.stats
         if checkpoint:
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
@@ -542,12 +525,8 @@ class Run:
                        "args": dataclasses.asdict(self.args)}, f, indent=2)
         os.replace(self.path["summary.json"] + ".tmp", self.path["summary.json"])
 
-    def __enter__(self):
-        return self
-
     def __exit__(self, error_type, error, traceback):
-        """The loop ended or stopped: the last checkpoint (always when stopped early), summary.json, one line.
-        A crash, a failed write or a second signal: summary.json says what was done, with no new checkpoint."""
+        """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
         completed = error_type is None and self.stats["updates"] == self.total_updates
         try:
             self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed),
@@ -559,16 +538,16 @@ class Run:
             self.wandb.finish(exit_code=0 if error_type is None else 1)
         if completed:
             print(f"done: cumulative_reward {self.stats['cumulative_reward']:.1f}, outputs in {self.dir}")
-        elif error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
+            return True
+        if error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
             return False  # a crash keeps its traceback
-        else:  # a signal exits with 128 + its number (130 for Ctrl-C, 143 for SIGTERM)
-            stopped = error_type in (None, KeyboardInterrupt)
-            self.exit_code = 128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
-            what = (f"interrupted after update {self.stats['updates']}" if error_type is None else
-                    f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}")
-            saved = f"the checkpoint of update {self.checkpointed}" if self.checkpointed else "no checkpoint yet"
-            print(f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume "
-                  f"{self.dir}", file=sys.stderr)
+        stopped = error_type in (None, KeyboardInterrupt)  # by a signal: exit 128 + its number (130 Ctrl-C, 143 TERM)
+        self.exit_code = 128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
+        what = (f"interrupted after update {self.stats['updates']}" if error_type is None else
+                f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}")
+        saved = f"the checkpoint of update {self.checkpointed}" if self.checkpointed else "no checkpoint yet"
+        print(f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume "
+              f"{self.dir}", file=sys.stderr)
         return True
 # End of the run bookkeeping. =====================================================================
 

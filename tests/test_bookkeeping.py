@@ -93,7 +93,7 @@ def test_the_bookkeeping_block_is_byte_identical_in_the_three_scripts():
         assert source.count(BLOCK_START) == 1 and source.count(BLOCK_END) == 1, script
         blocks.append(source[source.index(BLOCK_START):source.index(BLOCK_END)])
     assert blocks[0] == blocks[1] == blocks[2]
-    assert 150 < len(blocks[0].splitlines()) <= 250  # the whole block, not a stub; and short
+    assert 150 < len(blocks[0].splitlines()) <= 205  # the whole block, not a stub; and short
 
 
 def test_the_shared_args_have_one_order_and_one_docstring():
@@ -267,7 +267,8 @@ def test_track_without_a_wandb_login_is_one_line(tmp_path):
                                  env=env))
     lines = stderr.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: --track: W&B did not start"), stderr[-2000:]
-    assert not (tmp_path / "run").exists()  # nothing left behind: the same command works after `wandb login`
+    # No run files left behind (W&B may leave its logs): the same command works after `wandb login`.
+    assert not any((tmp_path / "run" / name).exists() for name in ("metrics.jsonl", "summary.json", "checkpoint.pt"))
 
 
 def test_a_run_dir_in_use_refuses_a_second_process_until_the_first_is_killed(tmp_path):
