@@ -1,22 +1,15 @@
-"""Lifelong PPO on Procgen: each task is one level of one game, played for a fixed number of steps.
+"""Lifelong PPO on Procgen, the TRAC paper's setting: task k plays only level first_level + k of one game.
 
-Task k plays only level `first_level + k` (num_levels=1, start_level=first_level+k, hard mode), so
-the agent meets a new level every `steps_per_task` environment steps: the TRAC paper's Procgen
-setting, with the official code's PPO by default. Rewards are learned normalized, as its
-VecNormalize(ob=False): divided by the running standard deviation of each env's 0.99-discounted
-return and clipped to +-10, with fresh statistics at each level; metrics.jsonl and summary.json keep
-the raw returns. gamma is 0.999; advantages are normalized once over the whole batch; the policy and
-value heads are single Linear layers with orthogonal init (gains 0.01 and 1), the trunk Xavier;
-plain Adam has eps 1e-5 and the Adam inside TRAC torch's default 1e-8. After a warm start TRAC wraps
-a fresh Adam, as the official code does (--no-warmstart-fresh-adam keeps the warm-started one).
+The agent meets a new level every --steps-per-task env steps. PPO is the official code's: an IMPALA CNN,
+advantages normalized once per batch, rewards normalized as its VecNormalize(ob=False) with fresh statistics
+at each level (metrics.jsonl and summary.json keep the raw returns).
 
     python ppo_procgen_lifelong.py --env-id starpilot --optimizer trac
     python ppo_procgen_lifelong.py --resume runs/<run name>      # continue after Ctrl-C or a crash
 
-Resuming restores the model, the optimizer (TRAC included), the RNGs, the reward normalizer's
-statistics and the metric accumulators, but not the C++ game state, which procgen cannot save: the
-env is rebuilt at the current level and starts fresh episodes. A resumed run therefore follows the
-same schedule, but not bit for bit the same trajectory.
+A resume restores the model, the optimizer, torch's RNGs, the reward normalizer and the counters, but not the
+C++ game state, which procgen cannot save: the env is rebuilt at the current level with fresh episodes, so a
+resumed run follows the same schedule, but not bit for bit the same trajectory.
 """
 
 import contextlib
@@ -47,18 +40,15 @@ import tyro
 
 from trac import TRAC
 
-# procgen imports the unmaintained gym 0.26 and gym3, which print a banner and raise deprecation
-# warnings at import time; they would bury this script's own one-line messages.
+# procgen's gym 0.26 and gym3 print a banner and warnings at import, burying this script's one-line messages.
 with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
     warnings.simplefilter("ignore")
     from procgen import ProcgenEnv
 
-PROCGEN_GAMES = (
-    "bigfish", "bossfight", "caveflyer", "chaser", "climber", "coinrun", "dodgeball", "fruitbot",
-    "heist", "jumper", "leaper", "maze", "miner", "ninja", "plunder", "starpilot",
-)
+PROCGEN_GAMES = ("bigfish", "bossfight", "caveflyer", "chaser", "climber", "coinrun", "dodgeball", "fruitbot",
+                 "heist", "jumper", "leaper", "maze", "miner", "ninja", "plunder", "starpilot")
 MAX_LEVEL = 2**31 - 1  # procgen's level seeds are C ints
-FRAME_SHAPE = (64, 64, 3)
+FRAME_SHAPE, NUM_ACTIONS = (64, 64, 3), 15  # the same in every game (15 joystick and button combinations)
 
 
 @dataclass
@@ -145,22 +135,20 @@ class Args:
 
 
 def validate_args(args: Args) -> dict:
-    """Refuse, in one line, flags that cannot make a run (nothing has started yet); return the memory that
-    the sizes need, {the flags behind it: bytes}, for check_args to compare with the machine's."""
+    """Refuse flags that cannot make a run; return the memory the sizes need, {the flags behind it: bytes}."""
     if args.env_id not in PROCGEN_GAMES:
         refuse(f"unknown Procgen game {args.env_id!r}; choose one of {', '.join(PROCGEN_GAMES)}")
-    for name in ("num_tasks", "steps_per_task", "num_envs", "num_steps", "num_minibatches", "update_epochs"):
-        if getattr(args, name) <= 0:
-            refuse(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("first_level", "warmstart_steps", "checkpoint_every", "ent_coef", "vf_coef", "max_grad_norm"):
-        if getattr(args, name) < 0:
-            refuse(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    for name in ("learning_rate", "adam_eps", "trac_adam_eps", "clip_coef"):
-        if not getattr(args, name) > 0:
-            refuse(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0 <= getattr(args, name) <= 1:
-            refuse(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    for rule, holds, names in (
+        ("positive", lambda value: value > 0, ("num_tasks", "steps_per_task", "num_envs", "num_steps",
+                                               "num_minibatches", "update_epochs", "learning_rate", "adam_eps",
+                                               "trac_adam_eps", "clip_coef")),
+        (">= 0", lambda value: value >= 0, ("first_level", "warmstart_steps", "checkpoint_every", "ent_coef",
+                                            "vf_coef", "max_grad_norm")),
+        ("in [0, 1]", lambda value: 0 <= value <= 1, ("gamma", "gae_lambda")),
+    ):
+        for name in names:
+            if not holds(getattr(args, name)):
+                refuse(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
     if args.first_level + args.num_tasks - 1 > MAX_LEVEL:
         refuse(f"--first-level + --num-tasks - 1 must be at most {MAX_LEVEL} (Procgen level seeds are C ints)")
     batch_size = args.num_envs * args.num_steps
@@ -173,8 +161,7 @@ def validate_args(args: Args) -> dict:
         refuse("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
     if args.warmstart_steps >= args.num_tasks * (args.steps_per_task // batch_size) * batch_size:
         refuse(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
-    # A game holds about 0.4 MiB; the rollout keeps uint8 frames, and a minibatch's forward and
-    # backward passes hold about 100 floats per input pixel.
+    # A game holds about 0.4 MiB, the rollout uint8 frames, a minibatch's passes about 100 floats per input pixel.
     frame = math.prod(FRAME_SHAPE)
     return {f"--num-envs {args.num_envs}": args.num_envs * 2**20,
             f"--num-envs {args.num_envs} x --num-steps {args.num_steps}":
@@ -184,19 +171,12 @@ def validate_args(args: Args) -> dict:
 
 def make_env(args: Args, task: int, rand_seed: int):
     """num_envs copies of the task's single level."""
-    return ProcgenEnv(
-        num_envs=args.num_envs,
-        env_name=args.env_id,
-        num_levels=1,
-        start_level=args.first_level + task,
-        distribution_mode=args.distribution_mode,
-        rand_seed=rand_seed,
-    )
+    return ProcgenEnv(num_envs=args.num_envs, env_name=args.env_id, num_levels=1, start_level=args.first_level + task,
+                      distribution_mode=args.distribution_mode, rand_seed=rand_seed)
 
 
 def close_env(envs) -> None:
-    # gym3's ToBaselinesVecEnv.close() does nothing; the game threads and buffers belong to the
-    # wrapped C++ env, which must be closed itself or they live until garbage collection.
+    # gym3's ToBaselinesVecEnv.close() does nothing: the wrapped C++ env holds the game threads and buffers.
     envs.env.close()
 
 
@@ -206,15 +186,9 @@ def env_seed(seed: int, task: int, update: int) -> int:
     return int(np.random.SeedSequence([seed, task, update]).generate_state(1)[0] >> 1)
 
 
-def obs_fingerprint(frame: np.ndarray) -> int:
-    """A cheap checksum of one frame: tells the levels apart in metrics.jsonl."""
-    return zlib.crc32(frame.tobytes())
-
-
 class RewardNormalizer:
-    """The official code's VecNormalize(ob=False) reward filter: each env keeps a running
-    0.99-discounted return (zeroed at its episode's end); the running variance of those returns,
-    over all envs and steps, scales the rewards, which are clipped to +-10."""
+    """The official code's VecNormalize(ob=False) reward filter: rewards over the running std, across envs and steps,
+    of each env's 0.99-discounted return (zeroed at its episode's end), clipped to +-10."""
 
     def __init__(self, num_envs: int, gamma: float = 0.99, clip: float = 10.0, epsilon: float = 1e-8):
         self.returns = np.zeros(num_envs)
@@ -274,8 +248,7 @@ class ConvSequence(nn.Module):
 
 
 class Agent(nn.Module):
-    """IMPALA CNN (channels 16, 32, 32; Xavier init) with one Linear each for the policy and value
-    heads (orthogonal init, gains 0.01 and 1); input: uint8 NHWC frames."""
+    """IMPALA CNN (channels 16, 32, 32; Xavier init), Linear policy and value heads (orthogonal, gains 0.01, 1)."""
 
     def __init__(self, frame_shape, num_actions: int):
         super().__init__()
@@ -285,13 +258,8 @@ class Agent(nn.Module):
             blocks.append(ConvSequence(channels, out_channels))
             channels = out_channels
             height, width = (height + 1) // 2, (width + 1) // 2  # the pool's padding keeps the edge rows
-        self.network = nn.Sequential(
-            *blocks,
-            nn.ReLU(),
-            nn.Flatten(),
-            xavier_init(nn.Linear(channels * height * width, 256)),
-            nn.ReLU(),
-        )
+        self.network = nn.Sequential(*blocks, nn.ReLU(), nn.Flatten(),
+                                     xavier_init(nn.Linear(channels * height * width, 256)), nn.ReLU())
         self.actor = orthogonal_init(nn.Linear(256, num_actions), gain=0.01)
         self.critic = orthogonal_init(nn.Linear(256, 1), gain=1.0)
 
@@ -544,41 +512,28 @@ if __name__ == "__main__":
     description = {"env_id": args.env_id, "num_tasks": args.num_tasks, "updates_per_task": updates_per_task,
                    "steps_per_task": args.steps_per_task}
     with Run(args, checkpoint, kept_metrics, run_name, description, total_updates) as run:
-        # The spaces are the same for every level of a game; a throwaway env tells them.
-        probe_env = make_env(args, 0, env_seed(args.seed, 0, 0))
-        frame_shape = probe_env.observation_space["rgb"].shape
-        num_actions = probe_env.action_space.n
-        close_env(probe_env)
-
-        agent = Agent(frame_shape, num_actions).to(device)
+        agent = Agent(FRAME_SHAPE, NUM_ACTIONS).to(device)
         adam = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
         def make_trac():
-            """TRAC from the weights as they are: around a fresh Adam (eps trac_adam_eps), or, after a warm
-            start with --no-warmstart-fresh-adam, around the warm-started one."""
+            """TRAC from the weights as they are, around a fresh Adam or (--no-warmstart-fresh-adam) the old one."""
             if args.warmstart_steps > 0 and not args.warmstart_fresh_adam:
                 return TRAC(adam)
             return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps))
 
-        trac_active = args.optimizer == "trac" and warmstart_updates == 0
-        reward_stats = None  # the reward normalizer's statistics, for a resume in mid-task
+        trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         if checkpoint is not None:
             agent.load_state_dict(checkpoint["agent"])
-            trac_active = checkpoint["trac_active"]
-            reward_stats = checkpoint["reward_normalizer"]
         optimizer = make_trac() if trac_active else adam
         if checkpoint is not None:
             optimizer.load_state_dict(checkpoint["optimizer"])
             run.restore_rng(checkpoint)
 
         # Rollout storage, allocated once; frames stay uint8 until the network converts them.
-        obs_buf = torch.zeros((args.num_steps, args.num_envs) + tuple(frame_shape), dtype=torch.uint8, device=device)
+        obs_buf = torch.zeros((args.num_steps, args.num_envs) + FRAME_SHAPE, dtype=torch.uint8, device=device)
         actions_buf = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
-        logprobs_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
-        rewards_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
-        dones_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
-        values_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
-        advantages_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        logprobs_buf, rewards_buf, dones_buf, values_buf, advantages_buf = (
+            torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(5))
 
         def checkpoint_state():
             return {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "trac_active": trac_active,
@@ -589,38 +544,32 @@ if __name__ == "__main__":
             task = (update - 1) // updates_per_task
             level = args.first_level + task
             if task != current_task:
-                # A new env starts every episode afresh (episodes cut by the switch are never
-                # counted), with fresh reward statistics unless this is a resume in mid-task.
+                # A new env starts every episode afresh (episodes cut by the switch are never counted).
                 if envs is not None:
                     close_env(envs)
                 envs = make_env(args, task, env_seed(args.seed, task, update))
                 first_frames = envs.reset()["rgb"]
-                task_fingerprint = obs_fingerprint(first_frames[0])
+                task_fingerprint = zlib.crc32(first_frames[0].tobytes())  # tells the levels apart in metrics.jsonl
                 next_obs = torch.from_numpy(first_frames).to(device)
                 next_done = torch.zeros(args.num_envs, device=device)
                 episode_returns = np.zeros(args.num_envs)
                 if args.reward_processing == "normalize":
                     normalizer = RewardNormalizer(args.num_envs)
-                    if reward_stats is not None and current_task is None and (update - 1) % updates_per_task:
-                        normalizer.load(reward_stats)
+                    if checkpoint is not None and current_task is None and (update - 1) % updates_per_task:
+                        normalizer.load(checkpoint["reward_normalizer"])  # a resume in mid-task
                 current_task = task
             elif args.normalizer_reset_every_rollout and normalizer is not None:  # gym3 leaves the games running
                 normalizer.returns[:] = 0.0
             if not trac_active and args.optimizer == "trac" and update > warmstart_updates:
-                optimizer = make_trac()  # the warm-started weights become TRAC's reference point
-                trac_active = True
+                optimizer, trac_active = make_trac(), True  # the warm-started weights become TRAC's reference point
 
             # rollout
-            finished_returns, raw_reward_sum = [], 0.0
-            rollout_start, env_time = time.perf_counter(), 0.0
+            finished_returns, raw_reward_sum, env_time, rollout_start = [], 0.0, 0.0, time.perf_counter()
             with torch.inference_mode():
                 for step in range(args.num_steps):
-                    obs_buf[step] = next_obs
-                    dones_buf[step] = next_done
+                    obs_buf[step], dones_buf[step] = next_obs, next_done
                     action, logprob, _, value = agent.get_action_and_value(next_obs)
-                    actions_buf[step] = action
-                    logprobs_buf[step] = logprob
-                    values_buf[step] = value
+                    actions_buf[step], logprobs_buf[step], values_buf[step] = action, logprob, value
                     actions = action.cpu().numpy()  # waits for the policy's forward pass
                     env_start = time.perf_counter()
                     frames, reward, done, _ = envs.step(actions)
@@ -649,12 +598,9 @@ if __name__ == "__main__":
                     last_gae = delta + args.gamma * args.gae_lambda * next_nonterminal * last_gae
                     advantages_buf[t] = last_gae
                 returns = advantages_buf + values_buf
-            b_obs = obs_buf.reshape((-1,) + tuple(frame_shape))
-            b_actions = actions_buf.reshape(-1)
-            b_logprobs = logprobs_buf.reshape(-1)
-            b_advantages = advantages_buf.reshape(-1)
-            b_returns = returns.reshape(-1)
-            b_values = values_buf.reshape(-1)
+            b_obs = obs_buf.reshape((-1,) + FRAME_SHAPE)
+            b_actions, b_logprobs, b_advantages, b_returns, b_values = (
+                buf.reshape(-1) for buf in (actions_buf, logprobs_buf, advantages_buf, returns, values_buf))
             if args.norm_adv:  # once over the whole batch, as the official code
                 b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
 
@@ -698,19 +644,12 @@ if __name__ == "__main__":
 
             # log
             fields = {
-                "level": level,
-                "policy_loss": policy_loss,
-                "value_loss": value_loss,
-                "entropy": entropy_mean,
-                "approx_kl": approx_kl_mean,
-                "clipfrac": clipfrac_mean,
-                "learning_rate": optimizer.param_groups[0]["lr"],
-                "raw_reward_mean": raw_reward_sum / batch_size,
+                "level": level, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
+                "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean,
+                "learning_rate": optimizer.param_groups[0]["lr"], "raw_reward_mean": raw_reward_sum / batch_size,
                 "learned_reward_mean": float(rewards_buf.mean()),
                 "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
-                "env_time_s": env_time,
-                "inference_time_s": rollout_time - env_time,
-                "update_time_s": update_time,
+                "env_time_s": env_time, "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
                 "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None,
             }
             if (update - 1) % updates_per_task == 0:
