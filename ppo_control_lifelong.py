@@ -1,13 +1,9 @@
 """Lifelong PPO on Gym Control (CartPole-v1, Acrobot-v1, LunarLander-v3), with Adam, TRAC or Mechanic.
 
-The paper's control protocol: 10 tasks of 200 PPO updates. A task is a piece of a piecewise-constant
-environment: by default every observation gets a constant offset, drawn per task and per dimension
-(the first task unshifted). One update collects 2 complete episodes (each cut at 400 steps), run side
-by side with one forward pass for both, then trains 5 epochs in minibatches of 32. As in the
-reference code, the value target is the discounted reward-to-go within the rollout (bootstrapped with
-V where the 400-step cap cuts an episode), the advantages are GAE(0.95) normalized per update, and
-rewards are divided by 20 for learning. The networks are small enough that one CPU thread beats a
-GPU here (one forward pass per env step), so --cuda is off by default.
+The paper's control protocol, as in its reference code: a task shifts every observation by a constant
+offset (task 0 unshifted); an update plays whole episodes side by side, one forward pass for all, and
+learns from the discounted reward-to-go (bootstrapped with V where the time limit cuts an episode)
+and GAE advantages. The networks are so small that one CPU thread beats a GPU, so --cuda is off.
 
     python ppo_control_lifelong.py --env-id CartPole-v1 --optimizer trac     # the paper's run
     python ppo_control_lifelong.py --env-id CartPole-v1 --optimizer adam --layer-norm
@@ -30,7 +26,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from typing import Literal, Optional
 
 import gymnasium as gym
@@ -42,7 +37,7 @@ import tyro
 from trac import TRAC
 
 
-@dataclass
+@dataclasses.dataclass
 class Args:
     # Experiment
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
@@ -145,9 +140,8 @@ ENV_IDS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
 HIDDEN_WIDTH = 128
 NUM_HIDDEN_LAYERS = 3
 CARTPOLE_GRAVITY = 9.8
-# Our choice for the appendix's gravity shift (its code is not public): task 0 keeps the default
-# gravity, tasks 1, 3, ... (0-based) multiply it by 10 and tasks 2, 4, ... divide it by 10, each
-# then scaled by 1 + 0.1 * Normal(0, 1).
+# Our choice for the appendix's gravity shift (its code is not public): task 0 keeps the default gravity,
+# tasks 1, 3, ... multiply it by 10 and tasks 2, 4, ... divide it by 10, each then scaled by 1 + 0.1 * Normal(0, 1).
 GRAVITY_FACTORS = (10.0, 0.1)
 GRAVITY_NOISE = 0.1
 
@@ -155,29 +149,30 @@ GRAVITY_NOISE = 0.1
 def validate_args(args: Args) -> dict:
     """Refuse, in one line, flags that cannot make a run (nothing has started yet); return the memory that
     the sizes need, {the flags behind it: bytes}, for check_args to compare with the machine's."""
-    if args.env_id not in ENV_IDS:
-        refuse(f"unknown --env-id {args.env_id!r}; choose one of {', '.join(ENV_IDS)}")
-    for name in ("num_tasks", "updates_per_task", "num_envs", "max_episode_steps", "minibatch_size", "update_epochs"):
-        if getattr(args, name) < 1:
-            refuse(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    for name in ("num_steps", "checkpoint_every", "warmstart_updates", "ent_coef", "vf_coef",
-                 "max_grad_norm", "shift_scale", "l2_init_coef", "weight_decay"):
-        if getattr(args, name) < 0:
-            refuse(f"--{name.replace('_', '-')} must be non-negative, got {getattr(args, name)}")
-    for name in ("learning_rate", "adam_eps", "clip_coef", "reward_scale"):
-        if not getattr(args, name) > 0:
-            refuse(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
-        refuse(f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma} and {args.gae_lambda}")
-    if args.shift == "gravity" and args.env_id != "CartPole-v1":
-        refuse(f"--shift gravity needs --env-id CartPole-v1, got {args.env_id}")
-    if args.warmstart_updates > 0 and args.optimizer != "trac":
-        refuse("--warmstart-updates needs --optimizer trac (it is Adam first, then TRAC)")
-    if args.warmstart_updates >= args.num_tasks * args.updates_per_task:
-        refuse(f"--warmstart-updates {args.warmstart_updates} leaves no update for TRAC "
-               f"(the run has {args.num_tasks * args.updates_per_task})")
-    if args.reset_on_shift and args.plasticity_injection:
-        refuse("--reset-on-shift and --plasticity-injection are alternatives; pick one")
+    bounds = {"at least 1": (lambda value: value >= 1, ("num_tasks", "updates_per_task", "num_envs",
+                                                        "max_episode_steps", "minibatch_size", "update_epochs")),
+              "non-negative": (lambda value: value >= 0, ("num_steps", "checkpoint_every", "warmstart_updates",
+                               "ent_coef", "vf_coef", "max_grad_norm", "shift_scale", "l2_init_coef", "weight_decay")),
+              "positive": (lambda value: value > 0, ("learning_rate", "adam_eps", "clip_coef", "reward_scale"))}
+    total_updates = args.num_tasks * args.updates_per_task
+    refusals = [  # (the flags break it, the message), refused in this order
+        (args.env_id not in ENV_IDS, f"unknown --env-id {args.env_id!r}; choose one of {', '.join(ENV_IDS)}"),
+        *((not holds(getattr(args, name)), f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
+          for rule, (holds, names) in bounds.items() for name in names),
+        (not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1,
+         f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma} and {args.gae_lambda}"),
+        (args.shift == "gravity" and args.env_id != "CartPole-v1",
+         f"--shift gravity needs --env-id CartPole-v1, got {args.env_id}"),
+        (args.warmstart_updates > 0 and args.optimizer != "trac",
+         "--warmstart-updates needs --optimizer trac (it is Adam first, then TRAC)"),
+        (args.warmstart_updates >= total_updates,
+         f"--warmstart-updates {args.warmstart_updates} leaves no update for TRAC (the run has {total_updates})"),
+        (args.reset_on_shift and args.plasticity_injection,
+         "--reset-on-shift and --plasticity-injection are alternatives; pick one"),
+    ]
+    for broken, message in refusals:
+        if broken:
+            refuse(message)
     # A LunarLander env with its Box2D world holds about 100 KiB (CartPole and Acrobot 3-4 KiB); a rollout
     # row of one env about 100 bytes, kept several times over by the update; a task's offsets and counters 1 KiB.
     horizon, horizon_flag = (args.num_steps, "--num-steps") if args.num_steps else (args.max_episode_steps, "--max-episode-steps")
@@ -187,29 +182,19 @@ def validate_args(args: Args) -> dict:
 
 
 def draw_task_shifts(args: Args, obs_dim: int):
-    """Every task's shift, drawn up front from a generator of its own, so that the schedule depends
-    on the seed alone (adam and trac with one seed see the same tasks). Task 0 is unshifted."""
+    """Every task's shift, from a generator of its own: the schedule depends on the seed alone. Task 0 is unshifted."""
     rng = np.random.default_rng(args.seed)
     obs_offsets = np.zeros((args.num_tasks, obs_dim))
     gravities = np.full(args.num_tasks, CARTPOLE_GRAVITY)
+    size, scale = (args.num_tasks - 1, obs_dim), args.shift_scale
     if args.shift == "observation":
-        size = (args.num_tasks - 1, obs_dim)
-        if args.shift_distribution == "normal":
-            obs_offsets[1:] = rng.normal(0.0, args.shift_scale, size)
-        else:
-            obs_offsets[1:] = rng.uniform(-args.shift_scale, args.shift_scale, size)
+        normal = args.shift_distribution == "normal"
+        obs_offsets[1:] = rng.normal(0.0, scale, size) if normal else rng.uniform(-scale, scale, size)
     elif args.shift == "gravity":
         for task in range(1, args.num_tasks):
             factor = GRAVITY_FACTORS[(task - 1) % 2]
             gravities[task] = CARTPOLE_GRAVITY * factor * (1.0 + GRAVITY_NOISE * rng.standard_normal())
     return obs_offsets, gravities
-
-
-def episode_seed(seed: int, update: int, env_index: int) -> int:
-    # A pure function of its inputs, so a resumed run starts exactly the episodes the uninterrupted
-    # one would have. (The three scripts seed their envs in three ways: one way would change the
-    # numbers of every committed run.)
-    return int(np.random.SeedSequence([seed, update, env_index]).generate_state(1)[0])
 
 
 class CReLU(nn.Module):
@@ -221,23 +206,19 @@ ACTIVATIONS = {"leaky_relu": lambda: nn.LeakyReLU(0.1), "relu": nn.ReLU, "crelu"
 
 
 def make_mlp(in_dim: int, out_dim: int, args: Args) -> nn.Sequential:
-    # CReLU doubles its input's width; halving the linear layers keeps every hidden output
-    # HIDDEN_WIDTH wide (at about half the parameters).
+    # CReLU doubles its input's width: halved linear layers keep every hidden output HIDDEN_WIDTH wide
     pre_width = HIDDEN_WIDTH // 2 if args.activation == "crelu" else HIDDEN_WIDTH
-    layers, width = [], in_dim
-    for _ in range(NUM_HIDDEN_LAYERS):
+    layers = []
+    for width in [in_dim] + [HIDDEN_WIDTH] * (NUM_HIDDEN_LAYERS - 1):
         layers.append(nn.Linear(width, pre_width))
         if args.layer_norm:
             layers.append(nn.LayerNorm(pre_width))
         layers.append(ACTIVATIONS[args.activation]())
-        width = HIDDEN_WIDTH
-    layers.append(nn.Linear(width, out_dim))
-    return nn.Sequential(*layers)
+    return nn.Sequential(*layers, nn.Linear(HIDDEN_WIDTH, out_dim))
 
 
 class InjectedNetwork(nn.Module):
-    """Plasticity injection: frozen(x) + fresh(x) - fresh_at_init(x), which equals frozen(x) at
-    first; only `fresh` trains."""
+    """Plasticity injection: frozen(x) + fresh(x) - fresh_at_init(x), frozen(x) at first; only `fresh` trains."""
 
     def __init__(self, frozen: nn.Module, fresh: nn.Module):
         super().__init__()
@@ -259,24 +240,22 @@ class Agent(nn.Module):
         self.policy = make_mlp(obs_dim, num_actions, args)
         self.value = make_mlp(obs_dim, 1, args)
 
-    def inject_plasticity(self, obs_dim: int, num_actions: int, args: Args) -> None:
+    def inject_plasticity(self, obs_dim: int, num_actions: int, args: Args) -> "Agent":
         self.policy = InjectedNetwork(self.policy, make_mlp(obs_dim, num_actions, args))
         self.value = InjectedNetwork(self.value, make_mlp(obs_dim, 1, args))
+        return self
 
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]
 
 
 def make_optimizer(params, args: Args, use_trac: bool):
-    # fused: one kernel per tensor. torch's default on CPU is a per-op loop over tensors, which
-    # makes Adam's step cost more than the forward and backward passes of these small networks
-    # (measured here: 1.9 ms default, 1.4 ms foreach, 0.5 ms fused for the CartPole agent).
+    # fused: on CPU torch's default loops over tensors, which made Adam's step cost more than the forward and
+    # backward passes (measured: 1.9 ms default, 1.4 ms foreach, 0.5 ms fused for the CartPole agent).
     adam_class = torch.optim.AdamW if args.weight_decay > 0 else torch.optim.Adam
-    if args.optimizer == "mechanic":
+    if args.optimizer == "mechanic":  # its authors' defaults (s_decay 0.01, s_init 1e-8, the six betas)
         from mechanic_pytorch import mechanize
-
-        # Its authors' defaults (s_decay 0.01, s_init 1e-8, the six betas); store_delta=False recovers the
-        # displacement as (x - ref)/(sum s + eps), which shrinks it while sum s is near eps.
+        # store_delta=False recovers the displacement as (x - ref)/(sum s + eps): it shrinks while sum s is near eps
         adam_class = mechanize(adam_class, store_delta=args.mechanic_store_delta)
     decay = {"weight_decay": args.weight_decay} if args.weight_decay > 0 else {}
     base = adam_class(params, lr=args.learning_rate, eps=args.adam_eps, fused=True, **decay)
@@ -292,46 +271,39 @@ def optimizer_scale(optimizer):
 
 
 def optimizer_state(optimizer) -> dict:
-    """optimizer.state_dict(), with Mechanic's per-parameter state (its reference, and with store_delta its
-    displacement), which it keys by the Parameter objects unknown to a resumed process, stored by position."""
+    """state_dict(), with Mechanic's state (keyed by Parameter objects a resumed process lacks) by position."""
     state = optimizer.state_dict()
     if "_mechanic" in optimizer.state:
         mechanic = state["state"].pop("_mechanic")
         params = [p for group in optimizer.param_groups for p in group["params"]]
-        state["mechanic"] = {k: v for k, v in mechanic.items() if not isinstance(k, torch.Tensor)}
-        state["mechanic"]["per_parameter"] = [mechanic[p] for p in params]
+        state["mechanic"] = {**{k: v for k, v in mechanic.items() if not isinstance(k, torch.Tensor)},
+                             "per_parameter": [mechanic[p] for p in params]}
     return state
 
 
 def load_optimizer_state(optimizer, state: dict) -> None:
-    state = dict(state)
-    mechanic = state.pop("mechanic", None)
-    optimizer.load_state_dict(state)
-    if mechanic is not None:
+    optimizer.load_state_dict({k: v for k, v in state.items() if k != "mechanic"})
+    if "mechanic" in state:
         params = [p for group in optimizer.param_groups for p in group["params"]]
-        per_parameter = mechanic.pop("per_parameter")
-        optimizer.state["_mechanic"] = {**mechanic, **dict(zip(params, per_parameter))}
+        mechanic = {k: v for k, v in state["mechanic"].items() if k != "per_parameter"}
+        optimizer.state["_mechanic"] = {**mechanic, **dict(zip(params, state["mechanic"]["per_parameter"]))}
 
 
 def compute_gae(rewards, values, next_values, terminated, dones, gamma, gae_lambda):
-    """GAE over (time, env) arrays; next_values holds V(s') for every step. A terminal state is
-    worth 0, while a truncation (time limit) keeps V(final observation): the episode was cut, not
-    ended. `dones` (terminal or truncated) stops the recursion at episode ends, and the last row
-    bootstraps from next_values."""
+    """GAE over (time, env) arrays, next_values holding V(s') for every step: a terminal state is worth 0, a
+    truncated one V(final observation); `dones` (either) stops the recursion, the last row bootstraps."""
     deltas = rewards + gamma * next_values * (1.0 - terminated) - values
     advantages = torch.zeros_like(deltas)
     carry = torch.zeros_like(deltas[0])
-    continues = 1.0 - dones
     for t in reversed(range(len(deltas))):
-        carry = deltas[t] + gamma * gae_lambda * continues[t] * carry
+        carry = deltas[t] + gamma * gae_lambda * (1.0 - dones[t]) * carry
         advantages[t] = carry
     return advantages
 
 
 def discounted_reward_to_go(rewards, next_values, terminated, dones, gamma):
-    """The reference code's value target, over (time, env) arrays: the discounted sum of rewards to
-    the end of the episode. Where the episode was cut (a time limit, or the end of the rollout) the
-    sum is bootstrapped with V(the next observation); a terminal state adds nothing."""
+    """The reference code's value target over (time, env) arrays: the discounted sum of rewards to the episode's
+    end, bootstrapped with V(next observation) where it was cut (time limit, rollout end), not where it ended."""
     returns = torch.zeros_like(rewards)
     ends = dones.clone()
     ends[-1] = 1.0  # the rollout's last row ends whatever is still running
@@ -571,20 +543,16 @@ if __name__ == "__main__":
     description = {"env_id": args.env_id, "num_tasks": args.num_tasks, "updates_per_task": args.updates_per_task,
                    "steps_per_task": None}  # episode-based updates: no fixed step count
     with Run(args, checkpoint, kept_metrics, run_name, description, total_updates) as run:
-        # env setup: plain envs stepped one by one, since in episode mode an env simply stops once
-        # its episode is over and every update starts fresh episodes.
+        # env setup: plain envs stepped one by one (in episode mode an env idles once its episode is over)
         envs = [gym.make(args.env_id, max_episode_steps=args.max_episode_steps) for _ in range(args.num_envs)]
-        obs_dim = envs[0].observation_space.shape[0]
-        num_actions = envs[0].action_space.n
+        obs_dim, num_actions = envs[0].observation_space.shape[0], envs[0].action_space.n
         obs_offsets, gravities = draw_task_shifts(args, obs_dim)
 
         agent = Agent(obs_dim, num_actions, args).to(device)
         trac_active = args.optimizer == "trac" and args.warmstart_updates == 0
         if checkpoint is not None:  # rebuild the architecture the checkpoint was saved with, then load it
-            if args.plasticity_injection:
-                for _ in range((checkpoint["update"] - 1) // args.updates_per_task):
-                    agent.inject_plasticity(obs_dim, num_actions, args)
-                agent.to(device)
+            for _ in range((checkpoint["update"] - 1) // args.updates_per_task if args.plasticity_injection else 0):
+                agent.inject_plasticity(obs_dim, num_actions, args).to(device)
             agent.load_state_dict(checkpoint["agent"])
             trac_active = checkpoint["trac_active"]
         optimizer = make_optimizer(agent.trainable_parameters(), args, trac_active)
@@ -598,19 +566,15 @@ if __name__ == "__main__":
             return {"agent": agent.state_dict(), "optimizer": optimizer_state(optimizer), "trac_active": trac_active,
                     "l2_init_reference": l2_init_reference}
 
-        # Rollout storage, (time, env) first. In episode mode env i's data is rows [0, length_i);
-        # rows past it hold stale data that the valid mask drops.
+        # rollout storage, (time, env) first; in episode mode rows past an env's episode are stale (`valid` drops them)
         horizon = args.num_steps or args.max_episode_steps
-        obs_buf = np.zeros((horizon, args.num_envs, obs_dim), dtype=np.float32)
-        next_obs_buf = np.zeros((horizon, args.num_envs, obs_dim), dtype=np.float32)
+        obs_buf, next_obs_buf = (np.zeros((horizon, args.num_envs, obs_dim), dtype=np.float32) for _ in range(2))
+        logprobs_buf, rewards_buf, terminated_buf, dones_buf = (
+            np.zeros((horizon, args.num_envs), dtype=np.float32) for _ in range(4))
         actions_buf = np.zeros((horizon, args.num_envs), dtype=np.int64)
-        logprobs_buf = np.zeros((horizon, args.num_envs), dtype=np.float32)
-        rewards_buf = np.zeros((horizon, args.num_envs), dtype=np.float32)
-        terminated_buf = np.zeros((horizon, args.num_envs), dtype=np.float32)
-        dones_buf = np.zeros((horizon, args.num_envs), dtype=np.float32)
         raw_obs_now = np.zeros((args.num_envs, obs_dim), dtype=np.float32)  # before the task's offset
         running_returns = np.zeros(args.num_envs)
-        first_update, current_task = run.next_update, None
+        first_update = run.next_update
         for update in range(first_update, total_updates + 1):
             task = (update - 1) // args.updates_per_task
             task_starts = (update - 1) % args.updates_per_task == 0
@@ -618,31 +582,27 @@ if __name__ == "__main__":
                 if args.reset_on_shift:
                     agent = Agent(obs_dim, num_actions, args).to(device)
                 else:
-                    agent.inject_plasticity(obs_dim, num_actions, args)
-                    agent.to(device)
+                    agent.inject_plasticity(obs_dim, num_actions, args).to(device)
                 optimizer = make_optimizer(agent.trainable_parameters(), args, trac_active)
                 l2_init_reference = [p.detach().clone() for p in agent.trainable_parameters()]
             if args.optimizer == "trac" and not trac_active and update > args.warmstart_updates:
-                # Warm start over: wrap the very Adam that trained so far; the weights reached
-                # become TRAC's reference point.
-                optimizer = TRAC(optimizer)
-                trac_active = True
-            if task != current_task:
-                current_task = task
-                obs_offset = obs_offsets[task]
-                if args.shift == "gravity":
-                    for env in envs:
-                        env.unwrapped.gravity = float(gravities[task])
+                # warm start over: TRAC wraps the very Adam that trained so far, from the weights it reached
+                optimizer, trac_active = TRAC(optimizer), True
+            obs_offset = obs_offsets[task]
+            if args.shift == "gravity":  # set every update, since a resumed run may start mid-task
+                for env in envs:
+                    env.unwrapped.gravity = float(gravities[task])
 
-            # rollout: one batched policy pass for all envs per step. Episode mode starts fresh
-            # episodes every update and lets an env sit idle once its episode is over; fixed-length
-            # mode carries episodes over between updates and resets them as they end.
+            # rollout: one batched policy pass for all envs per step. Episode mode starts fresh episodes every
+            # update; fixed-length mode carries episodes over between updates and resets them as they end.
             if args.num_steps == 0 or update == first_update:
+                # Seeds of (seed, update, env) alone: a resumed run plays the episodes an uninterrupted one would.
+                # (The three scripts seed their envs in three ways: one way would change every committed run.)
                 for i, env in enumerate(envs):
-                    raw_obs_now[i], _ = env.reset(seed=episode_seed(args.seed, update, i))
+                    episode_seed = np.random.SeedSequence([args.seed, update, i]).generate_state(1)[0]
+                    raw_obs_now[i], _ = env.reset(seed=int(episode_seed))
                 running_returns[:] = 0.0
-            active = np.ones(args.num_envs, dtype=bool)
-            lengths = np.full(args.num_envs, horizon)
+            active, lengths = np.ones(args.num_envs, dtype=bool), np.full(args.num_envs, horizon)
             finished_returns = []
             with torch.inference_mode():
                 for step in range(horizon):
@@ -655,17 +615,14 @@ if __name__ == "__main__":
                     actions_buf[step] = actions[:, 0].cpu().numpy()
                     for i in np.flatnonzero(active):
                         raw_obs, reward, terminated, truncated, _ = envs[i].step(actions_buf[step, i])
-                        next_obs_buf[step, i] = raw_obs + obs_offset
-                        rewards_buf[step, i] = reward
-                        terminated_buf[step, i] = terminated
-                        dones_buf[step, i] = terminated or truncated
+                        next_obs_buf[step, i], rewards_buf[step, i] = raw_obs + obs_offset, reward
+                        terminated_buf[step, i], dones_buf[step, i] = terminated, terminated or truncated
                         running_returns[i] += reward
                         if terminated or truncated:
                             finished_returns.append(float(running_returns[i]))
                             running_returns[i] = 0.0
-                            if args.num_steps == 0:
-                                active[i] = False
-                                lengths[i] = step + 1
+                            if args.num_steps == 0:  # episode mode: the env idles until the next update
+                                active[i], lengths[i] = False, step + 1
                                 continue
                             raw_obs, _ = envs[i].reset()
                         raw_obs_now[i] = raw_obs
@@ -674,25 +631,19 @@ if __name__ == "__main__":
             num_rows = step + 1
 
             # bootstrap value: advantages and value targets, all values in one pass after the rollout
-            valid = torch.from_numpy(np.arange(num_rows)[:, None] < lengths[None, :]).to(device)
-            obs = torch.from_numpy(obs_buf[:num_rows]).to(device)
+            obs, next_obs, actions, logprobs, rewards, terminated, dones = (torch.from_numpy(buf[:num_rows]).to(device)
+                for buf in (obs_buf, next_obs_buf, actions_buf, logprobs_buf, rewards_buf, terminated_buf, dones_buf))
             with torch.no_grad():
-                values = agent.value(obs).squeeze(-1)
-                rewards = torch.from_numpy(rewards_buf[:num_rows]).to(device) * args.reward_scale
-                next_values = agent.value(torch.from_numpy(next_obs_buf[:num_rows]).to(device)).squeeze(-1)
-                terminated = torch.from_numpy(terminated_buf[:num_rows]).to(device)
-                dones = torch.from_numpy(dones_buf[:num_rows]).to(device)
+                values, next_values = agent.value(obs).squeeze(-1), agent.value(next_obs).squeeze(-1)
+                rewards = rewards * args.reward_scale
                 advantages = compute_gae(rewards, values, next_values, terminated, dones, args.gamma, args.gae_lambda)
                 if args.value_target == "reward-to-go":
                     returns = discounted_reward_to_go(rewards, next_values, terminated, dones, args.gamma)
                 else:
                     returns = advantages + values
-            b_obs = obs[valid]
-            b_actions = torch.from_numpy(actions_buf[:num_rows]).to(device)[valid]
-            b_logprobs = torch.from_numpy(logprobs_buf[:num_rows]).to(device)[valid]
-            b_advantages = advantages[valid]
-            b_returns = returns[valid]
-            b_values = values[valid]
+            valid = torch.from_numpy(np.arange(num_rows)[:, None] < lengths[None, :]).to(device)
+            b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values = (
+                tensor[valid] for tensor in (obs, actions, logprobs, advantages, returns, values))
             batch_size = len(b_obs)
             if args.norm_adv:  # with 1e-5, as the reference code
                 b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std(correction=0) + 1e-5)
