@@ -1,22 +1,15 @@
 """Lifelong PPO on Atari: each task is a different game with the same number of actions.
 
-The games run one after the other (cycling when --num-tasks exceeds the list), --steps-per-task
-environment steps each, through ale-py's C++ vector environment, with the official code's setup by
-default: one 210x160 RGB frame per observation, frame skip 4 without max-pooling, sticky actions
-(0.25), no noop or fire resets, the minimal action set, raw rewards (switching games shifts the
-reward scale too, which the paper counts as part of the shift) and gamma 0.999; its PPO as in the
-Procgen script (single Linear heads with orthogonal init, advantages normalized over the batch,
-plain Adam eps 1e-5 and torch's default inside TRAC, a fresh Adam after a warm start). Two choices
-of the official code are flags, off by default: it feeds raw 0-255 pixels (here /255; --raw-pixels)
-and restarts the game at every rollout (here episodes run to their end; --reset-every-rollout).
---preprocessing deepmind gives the standard 84x84 gray 4-frame stack instead.
+The games play one after the other (cycling when --num-tasks exceeds them) on ale-py's C++ vector
+environment, with the minimal action set. The defaults are the official code's setup (raw rewards:
+switching games shifts the reward scale too, which the paper counts as part of the shift) and its PPO,
+as in the Procgen script; two of its choices are flags, off by default: --raw-pixels, --reset-every-rollout.
 
     python ppo_atari_lifelong.py --games atari6 --optimizer trac
     python ppo_atari_lifelong.py --games Qbert,SpaceInvaders --num-tasks 4 --steps-per-task 1000000
     python ppo_atari_lifelong.py --resume runs/<run name>
 
-A resumed run restores the model, the optimizer, the RNGs and the accumulators, but not the
-emulators' state: the envs start fresh episodes at the current game.
+A resumed run restores all but the emulators' state: the envs start fresh episodes at the current game.
 """
 
 import contextlib
@@ -36,7 +29,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from typing import Literal, Optional
 
 import ale_py
@@ -63,7 +55,7 @@ PREPROCESSING = {
 }
 
 
-@dataclass
+@dataclasses.dataclass
 class Args:
     # Experiment
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
@@ -80,7 +72,6 @@ class Args:
     """the Weights & Biases project"""
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
-
     # Lifelong schedule
     games: str = "atari6"
     """the games in order: atari6, atari9, or a comma-separated list of ale-py games (Qbert,SpaceInvaders) with one action count"""
@@ -98,7 +89,6 @@ class Args:
     """as the official code: every game restarts at each rollout, and a return is logged at a game over (or truncation) only, as the sum of the segments played since the last one, across rollouts and games"""
     env_threads: int = 0
     """worker threads of the ale-py vector environment; 0 means min(num_envs, CPU count)"""
-
     # Optimizer
     optimizer: Literal["adam", "trac"] = "trac"
     """adam: Adam alone; trac: TRAC wrapping the same Adam"""
@@ -112,7 +102,6 @@ class Args:
     """with trac: plain Adam for this many env steps (rounded up to updates), then TRAC from the weights reached"""
     warmstart_fresh_adam: bool = True
     """at the end of a warm start, TRAC wraps a fresh Adam (the official code); off: the warm-started one"""
-
     # PPO
     num_envs: int = 8
     """parallel environments"""
@@ -140,7 +129,6 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """global gradient norm clip; 0 disables clipping"""
-
     # Run bookkeeping
     run_dir: Optional[str] = None
     """where metrics.jsonl, summary.json and checkpoint.pt go; default runs/<run name>"""
@@ -150,49 +138,29 @@ class Args:
     """continue the run in this run dir with its own flags (only --cuda, --track, the W&B names and --checkpoint-every may change)"""
 
 
-def to_rom_id(game: str) -> str:
-    # ale-py names ROMs in snake_case ("UpNDown" -> "up_n_down"); comparing with the underscores
-    # dropped also accepts snake_case input and ROM ids with digits such as "tic_tac_toe_3d".
-    rom_by_key = {rom_id.replace("_", ""): rom_id for rom_id in roms.get_all_rom_ids()}
-    return rom_by_key.get(game.replace("_", "").lower())
-
-
-def parse_games(spec: str) -> list:
-    if spec in GAME_SETS:
-        return list(GAME_SETS[spec])
-    return [name.strip() for name in spec.split(",") if name.strip()]
-
-
-def minimal_action_count(rom_id: str) -> int:
-    # One emulator, no threads: cheaper than building a vector env just to read the action count.
-    ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Warning)  # no start-up banner on stderr
-    ale = ale_py.ALEInterface()
-    ale.loadROM(str(roms.get_rom_path(rom_id)))
-    return len(ale.getMinimalActionSet())
-
-
-def game_name(rom_id: str) -> str:
-    """The CamelCase name of an ale-py ROM id: "up_n_down" -> "UpNDown"."""
-    return "".join(part.capitalize() for part in rom_id.split("_"))
-
-
 @functools.lru_cache
 def resolve_games(spec: str) -> tuple:
-    """The games as (CamelCase name, rom id) pairs and their common action count; refuses unknown
-    games and games of different action counts."""
-    names = parse_games(spec)
+    """The games as (CamelCase name, ale-py ROM id) pairs, and their common action count."""
+    names = list(GAME_SETS[spec]) if spec in GAME_SETS else [name.strip() for name in spec.split(",") if name.strip()]
     if not names:
         refuse(f"--games {spec!r} names no game")
+    # ale-py's ROM ids are snake_case ("up_n_down"): matched without underscores, either spelling works.
+    camel_case = {rom_id: "".join(part.capitalize() for part in rom_id.split("_")) for rom_id in roms.get_all_rom_ids()}
+    rom_by_key = {rom_id.replace("_", ""): rom_id for rom_id in camel_case}
     games = []
     for name in names:
-        rom_id = to_rom_id(name)
+        rom_id = rom_by_key.get(name.replace("_", "").lower())
         if rom_id is None:
-            known = [game_name(r) for r in roms.get_all_rom_ids()]
-            close = difflib.get_close_matches(name, known, n=3)
+            close = difflib.get_close_matches(name, camel_case.values(), n=3)
             hint = f" (did you mean {', '.join(close)}?)" if close else ""
             refuse(f"unknown game {name!r}: not an ale-py ROM{hint}")
-        games.append((game_name(rom_id), rom_id))
-    counts = {name: minimal_action_count(rom_id) for name, rom_id in dict(games).items()}
+        games.append((camel_case[rom_id], rom_id))
+    ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Warning)  # no start-up banner on stderr
+    counts = {}
+    for name, rom_id in dict(games).items():  # one emulator each, no threads: cheaper than a vector env
+        ale = ale_py.ALEInterface()
+        ale.loadROM(str(roms.get_rom_path(rom_id)))
+        counts[name] = len(ale.getMinimalActionSet())
     if len(set(counts.values())) > 1:
         listed = ", ".join(f"{name}={count}" for name, count in counts.items())
         refuse(f"the games differ in action count ({listed}); one policy head needs one count")
@@ -207,23 +175,19 @@ def observation_shape(args: Args) -> tuple:
 
 
 def validate_args(args: Args) -> dict:
-    """Refuse, in one line, flags that cannot make a run (nothing has started yet); return the memory that
-    the sizes need, {the flags behind it: bytes}, for check_args to compare with the machine's."""
-    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "steps_per_task", "max_episode_frames"):
-        if getattr(args, name) <= 0:
-            refuse(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("num_tasks", "warmstart_steps", "checkpoint_every", "env_threads", "max_grad_norm", "ent_coef", "vf_coef"):
-        if getattr(args, name) < 0:
-            refuse(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    for name in ("learning_rate", "adam_eps", "trac_adam_eps", "clip_coef"):
-        if not getattr(args, name) > 0:
-            refuse(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0 <= getattr(args, name) <= 1:
-            refuse(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    for name in ("max_episode_frames", "env_threads"):  # ale-py takes them as C ints
-        if getattr(args, name) > 2**31 - 1:
-            refuse(f"--{name.replace('_', '-')} must be at most {2**31 - 1}, got {getattr(args, name)}")
+    """Refuse, in one line, flags that cannot make a run; return {the flags behind a size: the bytes it needs}."""
+    rules = [  # (flags, a valid value, the rule)
+        ("num_envs num_steps num_minibatches update_epochs steps_per_task max_episode_frames learning_rate adam_eps "
+         "trac_adam_eps clip_coef", lambda v: v > 0, "must be positive"),
+        ("num_tasks warmstart_steps checkpoint_every env_threads max_grad_norm ent_coef vf_coef", lambda v: v >= 0,
+         "must be >= 0"),
+        ("gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+        ("max_episode_frames env_threads", lambda v: v <= 2**31 - 1, f"must be at most {2**31 - 1}"),  # ale-py's C ints
+    ]
+    for names, valid, rule in rules:
+        for name in names.split():
+            if not valid(getattr(args, name)):
+                refuse(f"--{name.replace('_', '-')} {rule}, got {getattr(args, name)}")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
         refuse(f"the batch (num_envs * num_steps = {batch_size}) is not divisible by --num-minibatches {args.num_minibatches}")
@@ -231,48 +195,34 @@ def validate_args(args: Args) -> dict:
         refuse(f"--steps-per-task {args.steps_per_task} is smaller than one update's batch ({batch_size} steps)")
     if args.warmstart_steps and args.optimizer != "trac":
         refuse("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
-    games, _ = resolve_games(args.games)
-    num_tasks = args.num_tasks or len(games)
+    num_tasks = args.num_tasks or len(resolve_games(args.games)[0])
     if args.warmstart_steps >= num_tasks * (args.steps_per_task // batch_size) * batch_size:
         refuse(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
-    # An emulator with its frame buffers holds about 2.2 MiB; the rollout keeps uint8 observations,
-    # and a minibatch's forward and backward passes hold about 100 floats per input value.
-    frame = math.prod(observation_shape(args))
+    # An emulator holds about 2.2 MiB, the rollout uint8 observations, a minibatch's passes ~100 floats per input value.
+    frame, minibatch_size = math.prod(observation_shape(args)), batch_size // args.num_minibatches
     return {f"--num-envs {args.num_envs}": args.num_envs * 4 * 2**20,
-            f"--num-envs {args.num_envs} x --num-steps {args.num_steps}":
-                batch_size * frame + batch_size // args.num_minibatches * frame * 400,
+            f"--num-envs {args.num_envs} x --num-steps {args.num_steps}": (batch_size + minibatch_size * 400) * frame,
             f"--num-tasks {num_tasks}": num_tasks * 2**10}  # a task's counters: 1 KiB
 
 
 def make_envs(rom_id: str, args: Args, seed_rng: np.random.Generator):
-    # SAME_STEP autoreset: a done step carries the finished episode's last reward and already the next
-    # episode's first observation, so every transition is a real one (NEXT_STEP would interleave reset
-    # steps that must be masked out). reward_clipping=False: the raw score is reported; the script
-    # processes what it learns from. batch_size 0 (= num_envs) puts env i in row i whatever thread
-    # finishes first: determinism.
-    envs = AtariVectorEnv(
-        rom_id,
-        args.num_envs,
-        num_threads=args.env_threads,
-        autoreset_mode=AutoresetMode.SAME_STEP,
-        reward_clipping=False,
-        max_num_frames_per_episode=args.max_episode_frames,
-        **PREPROCESSING[args.preprocessing],
-    )
-    # Fresh seeds from a checkpointed generator: a resumed run starts new episodes, not replays. (The
-    # other scripts seed from a function of where they are; one way would change the numbers.)
+    # SAME_STEP autoreset: a done step already holds the next episode's first observation, so every transition
+    # is real. Raw rewards: the score is logged. batch_size 0 (= num_envs): env i in row i, whatever thread ends first.
+    envs = AtariVectorEnv(rom_id, args.num_envs, num_threads=args.env_threads, autoreset_mode=AutoresetMode.SAME_STEP,
+                          reward_clipping=False, max_num_frames_per_episode=args.max_episode_frames,
+                          **PREPROCESSING[args.preprocessing])
+    # Seeds from a checkpointed generator: a resumed run starts new episodes, not replays (the other scripts'
+    # way, seeds from where the run is, would change the numbers).
     obs, _ = envs.reset(seed=seed_rng.integers(0, 2**31 - 1, size=args.num_envs))
     return envs, obs
 
 
 class RewardNormalizer:
-    """The official code's VecNormalize(ob=False) reward filter: each env keeps a running
-    0.99-discounted return (zeroed at its episode's end); the running variance of those returns,
-    over all envs and steps, scales the rewards, which are clipped to +-10."""
+    """The official code's VecNormalize(ob=False) reward filter: rewards divided by the running std of each env's
+    0.99-discounted return (zeroed at its episode's end; over all envs and steps), clipped to +-10."""
 
     def __init__(self, num_envs: int, gamma: float = 0.99, clip: float = 10.0, epsilon: float = 1e-8):
-        self.returns = np.zeros(num_envs)
-        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
+        self.returns, self.mean, self.var, self.count = np.zeros(num_envs), 0.0, 1.0, 1e-4
         self.gamma, self.clip, self.epsilon = gamma, clip, epsilon
 
     def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
@@ -293,14 +243,12 @@ class RewardNormalizer:
         self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
 
 
-def xavier_init(layer: nn.Module) -> nn.Module:
-    nn.init.xavier_uniform_(layer.weight)
-    nn.init.zeros_(layer.bias)
-    return layer
-
-
-def orthogonal_init(layer: nn.Module, gain: float) -> nn.Module:
-    nn.init.orthogonal_(layer.weight, gain)
+def init_layer(layer: nn.Module, gain: Optional[float] = None) -> nn.Module:
+    """Zero biases; Xavier-uniform weights (the IMPALA CNN), or orthogonal ones of this gain (the heads)."""
+    if gain is None:
+        nn.init.xavier_uniform_(layer.weight)
+    else:
+        nn.init.orthogonal_(layer.weight, gain)
     nn.init.zeros_(layer.bias)
     return layer
 
@@ -308,8 +256,8 @@ def orthogonal_init(layer: nn.Module, gain: float) -> nn.Module:
 class ResidualBlock(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
-        self.conv0 = xavier_init(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
-        self.conv1 = xavier_init(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
+        self.conv0 = init_layer(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
+        self.conv1 = init_layer(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
 
     def forward(self, x):
         return x + self.conv1(torch.relu(self.conv0(torch.relu(x))))
@@ -318,7 +266,7 @@ class ResidualBlock(nn.Module):
 class ConvSequence(nn.Module):
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__()
-        self.conv = xavier_init(nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1))
+        self.conv = init_layer(nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1))
         self.pool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
         self.res0 = ResidualBlock(out_channels)
         self.res1 = ResidualBlock(out_channels)
@@ -328,9 +276,7 @@ class ConvSequence(nn.Module):
 
 
 class Agent(nn.Module):
-    """IMPALA CNN (channels 16, 32, 32; Xavier init) with one Linear each for the policy and value
-    heads (orthogonal init, gains 0.01 and 1). Input: uint8 observations of `obs_shape`, (stack, H, W)
-    gray or (stack, H, W, 3) colour; the first fully connected layer follows their size."""
+    """IMPALA CNN (channels 16, 32, 32) and Linear policy and value heads, on uint8 (stack, H, W[, 3]) observations."""
 
     def __init__(self, obs_shape: tuple, num_actions: int, raw_pixels: bool = False):
         super().__init__()
@@ -342,15 +288,10 @@ class Agent(nn.Module):
             blocks.append(ConvSequence(channels, out_channels))
             channels = out_channels
             height, width = (height + 1) // 2, (width + 1) // 2  # the pool's padding keeps the edge rows
-        self.network = nn.Sequential(
-            *blocks,
-            nn.ReLU(),
-            nn.Flatten(),
-            xavier_init(nn.Linear(channels * height * width, 256)),
-            nn.ReLU(),
-        )
-        self.actor = orthogonal_init(nn.Linear(256, num_actions), gain=0.01)
-        self.critic = orthogonal_init(nn.Linear(256, 1), gain=1.0)
+        self.network = nn.Sequential(*blocks, nn.ReLU(), nn.Flatten(),
+                                     init_layer(nn.Linear(channels * height * width, 256)), nn.ReLU())
+        self.actor = init_layer(nn.Linear(256, num_actions), gain=0.01)
+        self.critic = init_layer(nn.Linear(256, 1), gain=1.0)
 
     def features(self, obs):
         if obs.dim() == 5:  # (N, stack, H, W, colour) -> (N, stack * colour, H, W)
@@ -590,7 +531,6 @@ if __name__ == "__main__":
     updates_per_task = args.steps_per_task // batch_size
     total_updates = num_tasks * updates_per_task
     warmstart_updates = -(-args.warmstart_steps // batch_size)  # rounded up
-    task_games = [games[task % len(games)] for task in range(num_tasks)]
     obs_shape = observation_shape(args)
 
     random.seed(args.seed)
@@ -611,19 +551,13 @@ if __name__ == "__main__":
         agent = Agent(obs_shape, num_actions, args.raw_pixels).to(device)
         adam = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
-        def make_trac():
-            """TRAC from the weights as they are: around a fresh Adam (eps trac_adam_eps), or, after a warm
-            start with --no-warmstart-fresh-adam, around the warm-started one."""
+        def make_trac():  # TRAC from the weights as they are, around a fresh Adam or the warm-started one
             if args.warmstart_steps > 0 and not args.warmstart_fresh_adam:
                 return TRAC(adam)
             return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps))
-
-        trac_active = args.optimizer == "trac" and warmstart_updates == 0
-        reward_stats = None  # the reward normalizer's statistics, for a resume in mid-task
         if checkpoint is not None:
             agent.load_state_dict(checkpoint["agent"])
-            trac_active = checkpoint["trac_active"]
-            reward_stats = checkpoint["reward_normalizer"]
+        trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         optimizer = make_trac() if trac_active else adam
         if checkpoint is not None:
             optimizer.load_state_dict(checkpoint["optimizer"])
@@ -633,11 +567,8 @@ if __name__ == "__main__":
         # Rollout storage, allocated once; observations stay uint8 until the network converts them.
         obs_buf = torch.zeros((args.num_steps, args.num_envs) + obs_shape, dtype=torch.uint8, device=device)
         actions_buf = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
-        logprobs_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
-        rewards_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
-        dones_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
-        values_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
-        advantages_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        logprobs_buf, rewards_buf, dones_buf, values_buf, advantages_buf = (
+            torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(5))
 
         def checkpoint_state():
             return {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "trac_active": trac_active,
@@ -647,11 +578,9 @@ if __name__ == "__main__":
         envs, normalizer, current_task = None, None, None
         for update in range(run.next_update, total_updates + 1):
             task = (update - 1) // updates_per_task
-            game, rom_id = task_games[task]
+            game, rom_id = games[task % len(games)]
             if task != current_task:
-                if envs is not None:
-                    # Drop the old env before building the next one so its worker threads are joined
-                    # first; the C++ side has no close() of its own and frees everything on destruction.
+                if envs is not None:  # its worker threads end before the next env's start (the C++ side frees on del)
                     envs.close()
                     envs = None
                 envs, obs = make_envs(rom_id, args, env_seed_rng)
@@ -659,41 +588,35 @@ if __name__ == "__main__":
                 next_done = torch.zeros(args.num_envs, device=device)
                 if current_task is None or not args.reset_every_rollout:  # the official logger carries them on
                     episode_returns = np.zeros(args.num_envs)
-                if args.reward_processing == "normalize":  # fresh statistics at each game
+                if args.reward_processing == "normalize":  # fresh statistics at each game, or the checkpoint's
                     normalizer = RewardNormalizer(args.num_envs)
-                    if reward_stats is not None and current_task is None and (update - 1) % updates_per_task:
-                        normalizer.load(reward_stats)
+                    if checkpoint is not None and current_task is None and (update - 1) % updates_per_task:
+                        normalizer.load(checkpoint["reward_normalizer"])
                 current_task = task
             elif args.reset_every_rollout:  # episodes cut here go on in episode_returns, as the official logger's
                 next_obs = torch.as_tensor(envs.reset()[0], device=device)
                 if normalizer is not None:
                     normalizer.returns[:] = 0.0
             if not trac_active and args.optimizer == "trac" and update > warmstart_updates:
-                optimizer = make_trac()  # the warm-started weights become TRAC's reference point
-                trac_active = True
+                optimizer, trac_active = make_trac(), True  # the warm-started weights become TRAC's reference point
 
             # rollout
             finished_returns, raw_reward_sum = [], 0.0
             rollout_start, env_time = time.perf_counter(), 0.0
             with torch.inference_mode():
                 for step in range(args.num_steps):
-                    obs_buf[step] = next_obs
-                    dones_buf[step] = next_done
+                    obs_buf[step], dones_buf[step] = next_obs, next_done
                     action, logprob, _, value = agent.get_action_and_value(next_obs)
-                    actions_buf[step] = action
-                    logprobs_buf[step] = logprob
-                    values_buf[step] = value
+                    actions_buf[step], logprobs_buf[step], values_buf[step] = action, logprob, value
                     actions = action.cpu().numpy()  # waits for the policy's forward pass
                     env_start = time.perf_counter()
                     obs, reward, terminated, truncated, _ = envs.step(actions)
                     env_time += time.perf_counter() - env_start
                     done = terminated | truncated
-                    if args.reward_processing == "sign":
-                        learned = np.sign(reward)
-                    elif args.reward_processing == "normalize":
+                    if args.reward_processing == "normalize":
                         learned = normalizer(reward, done)
                     else:
-                        learned = reward
+                        learned = np.sign(reward) if args.reward_processing == "sign" else reward
                     rewards_buf[step] = torch.as_tensor(learned, dtype=torch.float32, device=device)
                     next_obs = torch.as_tensor(obs, device=device)
                     next_done = torch.as_tensor(done, dtype=torch.float32, device=device)
@@ -701,7 +624,6 @@ if __name__ == "__main__":
                     episode_returns += reward
                     finished_returns += episode_returns[done].tolist()
                     episode_returns[done] = 0.0
-
             rollout_time = time.perf_counter() - rollout_start
 
             # bootstrap value (a truncation at max_episode_frames counts as a termination, as CleanRL's)
@@ -764,23 +686,15 @@ if __name__ == "__main__":
             if not all(param.isfinite().all() for param in agent.parameters()):  # before a checkpoint keeps them
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
-            # log
+            # log: one metrics.jsonl row (add a field here to log it)
             fields = {
-                "game": game,
-                "policy_loss": policy_loss,
-                "value_loss": value_loss,
-                "entropy": entropy_mean,
-                "approx_kl": approx_kl_mean,
-                "clipfrac": clipfrac_mean,
-                "learning_rate": optimizer.param_groups[0]["lr"],
-                "raw_reward_mean": raw_reward_sum / batch_size,
+                "game": game, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
+                "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean,
+                "learning_rate": optimizer.param_groups[0]["lr"], "raw_reward_mean": raw_reward_sum / batch_size,
                 "learned_reward_mean": float(rewards_buf.mean()),
-                "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
-                "env_time_s": env_time,
-                "inference_time_s": rollout_time - env_time,
-                "update_time_s": update_time,
-                "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None,
-            }
+                "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None, "env_time_s": env_time,
+                "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
+                "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None}
             scale = float(optimizer.scale) if trac_active else None
             run.log_update(task, batch_size, finished_returns, scale, fields, checkpoint_state, label=f"{game} ")
             if run.stop_requested:
