@@ -1,15 +1,12 @@
 """Lifelong PPO on Procgen, the TRAC paper's setting: task k plays only level first_level + k of one game.
 
-The agent meets a new level every --steps-per-task env steps. PPO is the official code's: an IMPALA CNN,
-advantages normalized once per batch, rewards normalized as its VecNormalize(ob=False) with fresh statistics
-at each level (metrics.jsonl and summary.json keep the raw returns).
+PPO and its reward normalization are the official code's (metrics.jsonl and summary.json keep the raw returns).
 
     python ppo_procgen_lifelong.py --env-id starpilot --optimizer trac
     python ppo_procgen_lifelong.py --resume runs/<run name>      # continue after Ctrl-C or a crash
 
-A resume restores the model, the optimizer, torch's RNGs, the reward normalizer and the counters, but not the
-C++ game state, which procgen cannot save: the env is rebuilt at the current level with fresh episodes, so a
-resumed run follows the same schedule, but not bit for bit the same trajectory.
+A resume restores all but the C++ game state, which procgen cannot save: the env is rebuilt at the current
+level with fresh episodes, so a resumed run follows the same schedule, but not bit for bit the same trajectory.
 """
 
 import contextlib
@@ -30,7 +27,6 @@ import tempfile
 import time
 import warnings
 import zlib
-from dataclasses import dataclass
 from typing import Literal, Optional
 
 import numpy as np
@@ -51,7 +47,7 @@ MAX_LEVEL = 2**31 - 1  # procgen's level seeds are C ints
 FRAME_SHAPE, NUM_ACTIONS = (64, 64, 3), 15  # the same in every game (15 joystick and button combinations)
 
 
-@dataclass
+@dataclasses.dataclass
 class Args:
     # Experiment
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
@@ -138,7 +134,7 @@ def validate_args(args: Args) -> dict:
     """Refuse flags that cannot make a run; return the memory the sizes need, {the flags behind it: bytes}."""
     if args.env_id not in PROCGEN_GAMES:
         refuse(f"unknown Procgen game {args.env_id!r}; choose one of {', '.join(PROCGEN_GAMES)}")
-    for rule, holds, names in (
+    for rule, holds, names in (  # before the checks below, which divide by some of these
         ("positive", lambda value: value > 0, ("num_tasks", "steps_per_task", "num_envs", "num_steps",
                                                "num_minibatches", "update_epochs", "learning_rate", "adam_eps",
                                                "trac_adam_eps", "clip_coef")),
@@ -169,8 +165,10 @@ def validate_args(args: Args) -> dict:
             f"--num-tasks {args.num_tasks}": args.num_tasks * 2**10}  # a task's counters: 1 KiB
 
 
-def make_env(args: Args, task: int, rand_seed: int):
-    """num_envs copies of the task's single level."""
+def make_env(args: Args, task: int, update: int):
+    """num_envs copies of the task's single level, seeded by the run's seed, the task and the update: no generator
+    to save (control seeds each episode, Atari draws from a saved generator: one way would change the numbers)."""
+    rand_seed = int(np.random.SeedSequence([args.seed, task, update]).generate_state(1)[0] >> 1)
     return ProcgenEnv(num_envs=args.num_envs, env_name=args.env_id, num_levels=1, start_level=args.first_level + task,
                       distribution_mode=args.distribution_mode, rand_seed=rand_seed)
 
@@ -180,15 +178,8 @@ def close_env(envs) -> None:
     envs.env.close()
 
 
-def env_seed(seed: int, task: int, update: int) -> int:
-    """A fixed function of the run's seed and where the env is built, so no generator needs saving.
-    (Control seeds each episode, Atari draws from a saved generator: one way would change the numbers.)"""
-    return int(np.random.SeedSequence([seed, task, update]).generate_state(1)[0] >> 1)
-
-
 class RewardNormalizer:
-    """The official code's VecNormalize(ob=False) reward filter: rewards over the running std, across envs and steps,
-    of each env's 0.99-discounted return (zeroed at its episode's end), clipped to +-10."""
+    """The official VecNormalize(ob=False): rewards / the running std of 0.99-discounted returns, clipped to +-10."""
 
     def __init__(self, num_envs: int, gamma: float = 0.99, clip: float = 10.0, epsilon: float = 1e-8):
         self.returns = np.zeros(num_envs)
@@ -240,8 +231,7 @@ class ConvSequence(nn.Module):
         super().__init__()
         self.conv = xavier_init(nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1))
         self.pool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
-        self.res0 = ResidualBlock(out_channels)
-        self.res1 = ResidualBlock(out_channels)
+        self.res0, self.res1 = ResidualBlock(out_channels), ResidualBlock(out_channels)
 
     def forward(self, x):
         return self.res1(self.res0(self.pool(self.conv(x))))
@@ -515,8 +505,7 @@ if __name__ == "__main__":
         agent = Agent(FRAME_SHAPE, NUM_ACTIONS).to(device)
         adam = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
-        def make_trac():
-            """TRAC from the weights as they are, around a fresh Adam or (--no-warmstart-fresh-adam) the old one."""
+        def make_trac():  # TRAC from the weights as they are, around a fresh Adam or the warm-started one
             if args.warmstart_steps > 0 and not args.warmstart_fresh_adam:
                 return TRAC(adam)
             return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps))
@@ -547,12 +536,11 @@ if __name__ == "__main__":
                 # A new env starts every episode afresh (episodes cut by the switch are never counted).
                 if envs is not None:
                     close_env(envs)
-                envs = make_env(args, task, env_seed(args.seed, task, update))
+                envs = make_env(args, task, update)
                 first_frames = envs.reset()["rgb"]
                 task_fingerprint = zlib.crc32(first_frames[0].tobytes())  # tells the levels apart in metrics.jsonl
                 next_obs = torch.from_numpy(first_frames).to(device)
-                next_done = torch.zeros(args.num_envs, device=device)
-                episode_returns = np.zeros(args.num_envs)
+                next_done, episode_returns = torch.zeros(args.num_envs, device=device), np.zeros(args.num_envs)
                 if args.reward_processing == "normalize":
                     normalizer = RewardNormalizer(args.num_envs)
                     if checkpoint is not None and current_task is None and (update - 1) % updates_per_task:
@@ -582,7 +570,6 @@ if __name__ == "__main__":
                     episode_returns += reward
                     finished_returns += episode_returns[done].tolist()
                     episode_returns[done] = 0.0
-
             rollout_time = time.perf_counter() - rollout_start
 
             # bootstrap value

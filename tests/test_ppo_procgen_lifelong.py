@@ -95,8 +95,8 @@ def test_env_levels_differ_and_rebuilding_does_not_leak():
 
     args = script.Args(env_id=GAME, num_envs=2, first_level=20)
 
-    def first_frames(task, rand_seed):
-        envs = script.make_env(args, task, rand_seed)
+    def first_frames(task, update):  # the update the env is built at sets its seed
+        envs = script.make_env(args, task, update)
         frames = envs.reset()["rgb"]
         script.close_env(envs)
         return frames
