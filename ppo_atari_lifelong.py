@@ -1,15 +1,13 @@
 """Lifelong PPO on Atari: each task is a different game with the same number of actions.
 
-The games play one after the other (cycling when --num-tasks exceeds them) on ale-py's C++ vector
-environment, with the minimal action set. The defaults are the official code's setup (raw rewards:
-switching games shifts the reward scale too, which the paper counts as part of the shift) and its PPO,
-as in the Procgen script; two of its choices are flags, off by default: --raw-pixels, --reset-every-rollout.
+The games play one after the other (cycling when --num-tasks exceeds them) on ale-py's C++ vector environment,
+with the minimal action set. The defaults are the official code's setup and PPO, raw rewards included (a new
+game shifts the reward scale too, which the paper counts as part of the shift); --raw-pixels and
+--reset-every-rollout give two more of its choices. A resumed run restores all but the emulators' state: the envs
+start fresh episodes at the current game.
 
-    python ppo_atari_lifelong.py --games atari6 --optimizer trac
     python ppo_atari_lifelong.py --games Qbert,SpaceInvaders --num-tasks 4 --steps-per-task 1000000
     python ppo_atari_lifelong.py --resume runs/<run name>
-
-A resumed run restores all but the emulators' state: the envs start fresh episodes at the current game.
 """
 
 import contextlib
@@ -147,7 +145,8 @@ def resolve_games(spec: str) -> tuple:
     # ale-py's ROM ids are snake_case ("up_n_down"): matched without underscores, either spelling works.
     camel_case = {rom_id: "".join(part.capitalize() for part in rom_id.split("_")) for rom_id in roms.get_all_rom_ids()}
     rom_by_key = {rom_id.replace("_", ""): rom_id for rom_id in camel_case}
-    games = []
+    ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Warning)  # no start-up banner on stderr
+    games, counts = [], {}
     for name in names:
         rom_id = rom_by_key.get(name.replace("_", "").lower())
         if rom_id is None:
@@ -155,12 +154,9 @@ def resolve_games(spec: str) -> tuple:
             hint = f" (did you mean {', '.join(close)}?)" if close else ""
             refuse(f"unknown game {name!r}: not an ale-py ROM{hint}")
         games.append((camel_case[rom_id], rom_id))
-    ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Warning)  # no start-up banner on stderr
-    counts = {}
-    for name, rom_id in dict(games).items():  # one emulator each, no threads: cheaper than a vector env
-        ale = ale_py.ALEInterface()
+        ale = ale_py.ALEInterface()  # one emulator, no threads: cheaper than a vector env for the action count
         ale.loadROM(str(roms.get_rom_path(rom_id)))
-        counts[name] = len(ale.getMinimalActionSet())
+        counts[camel_case[rom_id]] = len(ale.getMinimalActionSet())
     if len(set(counts.values())) > 1:
         listed = ", ".join(f"{name}={count}" for name, count in counts.items())
         refuse(f"the games differ in action count ({listed}); one policy head needs one count")
@@ -601,8 +597,7 @@ if __name__ == "__main__":
                 optimizer, trac_active = make_trac(), True  # the warm-started weights become TRAC's reference point
 
             # rollout
-            finished_returns, raw_reward_sum = [], 0.0
-            rollout_start, env_time = time.perf_counter(), 0.0
+            finished_returns, raw_reward_sum, env_time, rollout_start = [], 0.0, 0.0, time.perf_counter()
             with torch.inference_mode():
                 for step in range(args.num_steps):
                     obs_buf[step], dones_buf[step] = next_obs, next_done
