@@ -1,13 +1,7 @@
 """Lifelong PPO on Gym Control (CartPole-v1, Acrobot-v1, LunarLander-v3), with Adam, TRAC or Mechanic.
 
-The paper's control protocol, as in its reference code: a task shifts every observation by a constant
-offset (task 0 unshifted); an update plays whole episodes side by side, one forward pass for all, and
-learns from the discounted reward-to-go (bootstrapped with V where the time limit cuts an episode)
-and GAE advantages. The networks are so small that one CPU thread beats a GPU, so --cuda is off.
-
-    python ppo_control_lifelong.py --env-id CartPole-v1 --optimizer trac     # the paper's run
-    python ppo_control_lifelong.py --env-id CartPole-v1 --optimizer adam --layer-norm
-    python ppo_control_lifelong.py --resume runs/<run name>
+The paper's control protocol and its reference code's PPO: a task shifts every observation by a constant
+offset; an update plays whole episodes side by side and learns from their discounted reward-to-go.
 """
 
 import contextlib
@@ -39,7 +33,6 @@ from trac import TRAC
 
 @dataclasses.dataclass
 class Args:
-    # Experiment
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment (part of the default run dir)"""
     seed: int = 1
@@ -54,8 +47,6 @@ class Args:
     """the Weights & Biases project"""
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
-
-    # Lifelong schedule
     env_id: str = "CartPole-v1"
     """the environment: CartPole-v1, Acrobot-v1 or LunarLander-v3"""
     num_tasks: int = 10
@@ -68,8 +59,6 @@ class Args:
     """observation shift: std of the normal offsets, or half-width of the uniform ones"""
     shift_distribution: Literal["normal", "uniform"] = "normal"
     """observation shift: offsets ~ Normal(0, scale) (the reference code) or U(-scale, scale)"""
-
-    # Optimizer
     optimizer: Literal["adam", "trac", "mechanic"] = "trac"
     """adam: Adam alone; trac: TRAC wrapping the same Adam; mechanic: Mechanic (mechanic-pytorch, its defaults) wrapping it"""
     learning_rate: float = 0.01
@@ -80,8 +69,6 @@ class Args:
     """with trac: plain Adam for this many updates, then TRAC(the same Adam) from the weights reached"""
     mechanic_store_delta: bool = False
     """with mechanic: store the base displacement (store_delta=True) instead of recovering it as (x - ref)/(sum s + eps)"""
-
-    # PPO
     num_envs: int = 2
     """environments run side by side; in episode mode, the episodes collected per update"""
     num_steps: int = 0
@@ -112,8 +99,6 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.0
     """global gradient norm clip; 0 disables clipping"""
-
-    # Baselines
     activation: Literal["leaky_relu", "relu", "crelu"] = "leaky_relu"
     """hidden activation: LeakyReLU(0.1) (the reference code), ReLU, or CReLU [relu(x), relu(-x)] on 64-unit layers"""
     layer_norm: bool = False
@@ -126,8 +111,6 @@ class Args:
     """privileged: re-initialize networks and optimizer (TRAC's reference point included) at every task start"""
     plasticity_injection: bool = False
     """at every task start after the first, freeze the networks and add fresh copies whose output starts at zero"""
-
-    # Run bookkeeping
     run_dir: Optional[str] = None
     """where metrics.jsonl, summary.json and checkpoint.pt go; default runs/<run name>"""
     checkpoint_every: int = 100
@@ -140,41 +123,33 @@ ENV_IDS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
 HIDDEN_WIDTH = 128
 NUM_HIDDEN_LAYERS = 3
 CARTPOLE_GRAVITY = 9.8
-# Our choice for the appendix's gravity shift (its code is not public): task 0 keeps the default gravity,
-# tasks 1, 3, ... multiply it by 10 and tasks 2, 4, ... divide it by 10, each then scaled by 1 + 0.1 * Normal(0, 1).
-GRAVITY_FACTORS = (10.0, 0.1)
-GRAVITY_NOISE = 0.1
 
 
 def validate_args(args: Args) -> dict:
-    """Refuse, in one line, flags that cannot make a run (nothing has started yet); return the memory that
-    the sizes need, {the flags behind it: bytes}, for check_args to compare with the machine's."""
-    bounds = {"at least 1": (lambda value: value >= 1, ("num_tasks", "updates_per_task", "num_envs",
-                                                        "max_episode_steps", "minibatch_size", "update_epochs")),
-              "non-negative": (lambda value: value >= 0, ("num_steps", "checkpoint_every", "warmstart_updates",
-                               "ent_coef", "vf_coef", "max_grad_norm", "shift_scale", "l2_init_coef", "weight_decay")),
-              "positive": (lambda value: value > 0, ("learning_rate", "adam_eps", "clip_coef", "reward_scale"))}
+    """Refuse, in one line, flags that cannot make a run; return {the flags behind a size: the bytes it needs}."""
+    if args.env_id not in ENV_IDS:
+        refuse(f"unknown --env-id {args.env_id!r}; choose one of {', '.join(ENV_IDS)}")
+    for rule, holds, names in (
+            ("at least 1", lambda value: value >= 1,
+             ("num_tasks", "updates_per_task", "num_envs", "max_episode_steps", "minibatch_size", "update_epochs")),
+            ("non-negative", lambda value: value >= 0, ("num_steps", "checkpoint_every", "warmstart_updates",
+             "ent_coef", "vf_coef", "max_grad_norm", "shift_scale", "l2_init_coef", "weight_decay")),
+            ("positive", lambda value: value > 0, ("learning_rate", "adam_eps", "clip_coef", "reward_scale"))):
+        for name in (name for name in names if not holds(getattr(args, name))):
+            refuse(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
+    if not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
+        refuse(f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma} and {args.gae_lambda}")
+    if args.shift == "gravity" and args.env_id != "CartPole-v1":
+        refuse(f"--shift gravity needs --env-id CartPole-v1, got {args.env_id}")
+    if args.warmstart_updates > 0 and args.optimizer != "trac":
+        refuse("--warmstart-updates needs --optimizer trac (it is Adam first, then TRAC)")
     total_updates = args.num_tasks * args.updates_per_task
-    refusals = [  # (the flags break it, the message), refused in this order
-        (args.env_id not in ENV_IDS, f"unknown --env-id {args.env_id!r}; choose one of {', '.join(ENV_IDS)}"),
-        *((not holds(getattr(args, name)), f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
-          for rule, (holds, names) in bounds.items() for name in names),
-        (not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1,
-         f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma} and {args.gae_lambda}"),
-        (args.shift == "gravity" and args.env_id != "CartPole-v1",
-         f"--shift gravity needs --env-id CartPole-v1, got {args.env_id}"),
-        (args.warmstart_updates > 0 and args.optimizer != "trac",
-         "--warmstart-updates needs --optimizer trac (it is Adam first, then TRAC)"),
-        (args.warmstart_updates >= total_updates,
-         f"--warmstart-updates {args.warmstart_updates} leaves no update for TRAC (the run has {total_updates})"),
-        (args.reset_on_shift and args.plasticity_injection,
-         "--reset-on-shift and --plasticity-injection are alternatives; pick one"),
-    ]
-    for broken, message in refusals:
-        if broken:
-            refuse(message)
-    # A LunarLander env with its Box2D world holds about 100 KiB (CartPole and Acrobot 3-4 KiB); a rollout
-    # row of one env about 100 bytes, kept several times over by the update; a task's offsets and counters 1 KiB.
+    if args.warmstart_updates >= total_updates:
+        refuse(f"--warmstart-updates {args.warmstart_updates} leaves no update for TRAC (the run has {total_updates})")
+    if args.reset_on_shift and args.plasticity_injection:
+        refuse("--reset-on-shift and --plasticity-injection are alternatives; pick one")
+    # A LunarLander env holds ~100 KiB (CartPole, Acrobot 3-4), a rollout row of one env ~100 bytes, kept a few times
+    # over by the update, a task's offsets and counters 1 KiB.
     horizon, horizon_flag = (args.num_steps, "--num-steps") if args.num_steps else (args.max_episode_steps, "--max-episode-steps")
     return {f"--num-envs {args.num_envs}": args.num_envs * 200 * 2**10,
             f"--num-envs {args.num_envs} x {horizon_flag} {horizon}": args.num_envs * horizon * 1000,
@@ -184,16 +159,15 @@ def validate_args(args: Args) -> dict:
 def draw_task_shifts(args: Args, obs_dim: int):
     """Every task's shift, from a generator of its own: the schedule depends on the seed alone. Task 0 is unshifted."""
     rng = np.random.default_rng(args.seed)
-    obs_offsets = np.zeros((args.num_tasks, obs_dim))
-    gravities = np.full(args.num_tasks, CARTPOLE_GRAVITY)
+    obs_offsets, gravities = np.zeros((args.num_tasks, obs_dim)), np.full(args.num_tasks, CARTPOLE_GRAVITY)
     size, scale = (args.num_tasks - 1, obs_dim), args.shift_scale
     if args.shift == "observation":
         normal = args.shift_distribution == "normal"
         obs_offsets[1:] = rng.normal(0.0, scale, size) if normal else rng.uniform(-scale, scale, size)
     elif args.shift == "gravity":
+        # our choice, as the appendix's code is not public: x10, /10, x10, ..., each times 1 + 0.1 * Normal(0, 1)
         for task in range(1, args.num_tasks):
-            factor = GRAVITY_FACTORS[(task - 1) % 2]
-            gravities[task] = CARTPOLE_GRAVITY * factor * (1.0 + GRAVITY_NOISE * rng.standard_normal())
+            gravities[task] = CARTPOLE_GRAVITY * (10.0, 0.1)[(task - 1) % 2] * (1.0 + 0.1 * rng.standard_normal())
     return obs_offsets, gravities
 
 
@@ -202,18 +176,16 @@ class CReLU(nn.Module):
         return torch.cat([torch.relu(x), torch.relu(-x)], dim=-1)
 
 
-ACTIVATIONS = {"leaky_relu": lambda: nn.LeakyReLU(0.1), "relu": nn.ReLU, "crelu": CReLU}
-
-
 def make_mlp(in_dim: int, out_dim: int, args: Args) -> nn.Sequential:
     # CReLU doubles its input's width: halved linear layers keep every hidden output HIDDEN_WIDTH wide
     pre_width = HIDDEN_WIDTH // 2 if args.activation == "crelu" else HIDDEN_WIDTH
+    activation = {"leaky_relu": lambda: nn.LeakyReLU(0.1), "relu": nn.ReLU, "crelu": CReLU}[args.activation]
     layers = []
     for width in [in_dim] + [HIDDEN_WIDTH] * (NUM_HIDDEN_LAYERS - 1):
         layers.append(nn.Linear(width, pre_width))
         if args.layer_norm:
             layers.append(nn.LayerNorm(pre_width))
-        layers.append(ACTIVATIONS[args.activation]())
+        layers.append(activation())
     return nn.Sequential(*layers, nn.Linear(HIDDEN_WIDTH, out_dim))
 
 
@@ -223,13 +195,10 @@ class InjectedNetwork(nn.Module):
     def __init__(self, frozen: nn.Module, fresh: nn.Module):
         super().__init__()
         self.frozen = frozen.requires_grad_(False)
-        self.fresh = fresh
-        self.fresh_at_init = copy.deepcopy(fresh).requires_grad_(False)
+        self.fresh, self.fresh_at_init = fresh, copy.deepcopy(fresh).requires_grad_(False)
 
     def forward(self, x):
-        with torch.no_grad():
-            anchor = self.frozen(x) - self.fresh_at_init(x)
-        return anchor + self.fresh(x)
+        return self.frozen(x) - self.fresh_at_init(x) + self.fresh(x)
 
 
 class Agent(nn.Module):
@@ -237,8 +206,7 @@ class Agent(nn.Module):
 
     def __init__(self, obs_dim: int, num_actions: int, args: Args):
         super().__init__()
-        self.policy = make_mlp(obs_dim, num_actions, args)
-        self.value = make_mlp(obs_dim, 1, args)
+        self.policy, self.value = make_mlp(obs_dim, num_actions, args), make_mlp(obs_dim, 1, args)
 
     def inject_plasticity(self, obs_dim: int, num_actions: int, args: Args) -> "Agent":
         self.policy = InjectedNetwork(self.policy, make_mlp(obs_dim, num_actions, args))
@@ -250,34 +218,22 @@ class Agent(nn.Module):
 
 
 def make_optimizer(params, args: Args, use_trac: bool):
-    # fused: on CPU torch's default loops over tensors, which made Adam's step cost more than the forward and
-    # backward passes (measured: 1.9 ms default, 1.4 ms foreach, 0.5 ms fused for the CartPole agent).
+    # fused: torch's CPU default made Adam's step dearer than the passes (CartPole: 1.9 ms, foreach 1.4, fused 0.5)
     adam_class = torch.optim.AdamW if args.weight_decay > 0 else torch.optim.Adam
-    if args.optimizer == "mechanic":  # its authors' defaults (s_decay 0.01, s_init 1e-8, the six betas)
+    if args.optimizer == "mechanic":  # with its authors' defaults
         from mechanic_pytorch import mechanize
-        # store_delta=False recovers the displacement as (x - ref)/(sum s + eps): it shrinks while sum s is near eps
         adam_class = mechanize(adam_class, store_delta=args.mechanic_store_delta)
-    decay = {"weight_decay": args.weight_decay} if args.weight_decay > 0 else {}
-    base = adam_class(params, lr=args.learning_rate, eps=args.adam_eps, fused=True, **decay)
+    base = adam_class(params, lr=args.learning_rate, eps=args.adam_eps, weight_decay=args.weight_decay, fused=True)
     return TRAC(base) if use_trac else base
-
-
-def optimizer_scale(optimizer):
-    """TRAC's S, or Mechanic's sum of s (None before its first step); None for plain Adam."""
-    if isinstance(optimizer, TRAC):
-        return float(optimizer.scale)
-    mechanic = optimizer.state.get("_mechanic")
-    return float(mechanic["s"].sum()) if mechanic is not None else None
 
 
 def optimizer_state(optimizer) -> dict:
     """state_dict(), with Mechanic's state (keyed by Parameter objects a resumed process lacks) by position."""
-    state = optimizer.state_dict()
+    state, params = optimizer.state_dict(), [p for group in optimizer.param_groups for p in group["params"]]
     if "_mechanic" in optimizer.state:
         mechanic = state["state"].pop("_mechanic")
-        params = [p for group in optimizer.param_groups for p in group["params"]]
-        state["mechanic"] = {**{k: v for k, v in mechanic.items() if not isinstance(k, torch.Tensor)},
-                             "per_parameter": [mechanic[p] for p in params]}
+        state["mechanic"] = {k: v for k, v in mechanic.items() if not isinstance(k, torch.Tensor)}
+        state["mechanic"]["per_parameter"] = [mechanic[p] for p in params]
     return state
 
 
@@ -290,11 +246,9 @@ def load_optimizer_state(optimizer, state: dict) -> None:
 
 
 def compute_gae(rewards, values, next_values, terminated, dones, gamma, gae_lambda):
-    """GAE over (time, env) arrays, next_values holding V(s') for every step: a terminal state is worth 0, a
-    truncated one V(final observation); `dones` (either) stops the recursion, the last row bootstraps."""
+    """GAE over (time, env) arrays; V(s') is 0 for a terminal s', kept for a truncated one; `dones` cuts the sum."""
     deltas = rewards + gamma * next_values * (1.0 - terminated) - values
-    advantages = torch.zeros_like(deltas)
-    carry = torch.zeros_like(deltas[0])
+    advantages, carry = torch.zeros_like(deltas), torch.zeros_like(deltas[0])
     for t in reversed(range(len(deltas))):
         carry = deltas[t] + gamma * gae_lambda * (1.0 - dones[t]) * carry
         advantages[t] = carry
@@ -302,15 +256,11 @@ def compute_gae(rewards, values, next_values, terminated, dones, gamma, gae_lamb
 
 
 def discounted_reward_to_go(rewards, next_values, terminated, dones, gamma):
-    """The reference code's value target over (time, env) arrays: the discounted sum of rewards to the episode's
-    end, bootstrapped with V(next observation) where it was cut (time limit, rollout end), not where it ended."""
-    returns = torch.zeros_like(rewards)
-    ends = dones.clone()
-    ends[-1] = 1.0  # the rollout's last row ends whatever is still running
-    carry = torch.zeros_like(rewards[0])
+    """The reference code's value target: discounted rewards to the episode's end, plus V(s') where it was cut."""
+    returns, carry = torch.zeros_like(rewards), next_values[-1] * (1.0 - terminated[-1])  # the rollout's end is a cut
     for t in reversed(range(len(rewards))):
         bootstrap = next_values[t] * (1.0 - terminated[t])
-        carry = rewards[t] + gamma * torch.where(ends[t] > 0, bootstrap, carry)
+        carry = rewards[t] + gamma * torch.where(dones[t] > 0, bootstrap, carry)
         returns[t] = carry
     return returns
 
@@ -544,7 +494,8 @@ if __name__ == "__main__":
                    "steps_per_task": None}  # episode-based updates: no fixed step count
     with Run(args, checkpoint, kept_metrics, run_name, description, total_updates) as run:
         # env setup: plain envs stepped one by one (in episode mode an env idles once its episode is over)
-        envs = [gym.make(args.env_id, max_episode_steps=args.max_episode_steps) for _ in range(args.num_envs)]
+        envs = [gym.wrappers.RecordEpisodeStatistics(gym.make(args.env_id, max_episode_steps=args.max_episode_steps))
+                for _ in range(args.num_envs)]
         obs_dim, num_actions = envs[0].observation_space.shape[0], envs[0].action_space.n
         obs_offsets, gravities = draw_task_shifts(args, obs_dim)
 
@@ -573,40 +524,30 @@ if __name__ == "__main__":
             np.zeros((horizon, args.num_envs), dtype=np.float32) for _ in range(4))
         actions_buf = np.zeros((horizon, args.num_envs), dtype=np.int64)
         raw_obs_now = np.zeros((args.num_envs, obs_dim), dtype=np.float32)  # before the task's offset
-        running_returns = np.zeros(args.num_envs)
-        first_update = run.next_update
-        for update in range(first_update, total_updates + 1):
+        for update in range(run.next_update, total_updates + 1):
             task = (update - 1) // args.updates_per_task
             task_starts = (update - 1) % args.updates_per_task == 0
             if task_starts and task > 0 and (args.reset_on_shift or args.plasticity_injection):
-                if args.reset_on_shift:
-                    agent = Agent(obs_dim, num_actions, args).to(device)
-                else:
-                    agent.inject_plasticity(obs_dim, num_actions, args).to(device)
+                agent = (Agent(obs_dim, num_actions, args) if args.reset_on_shift else
+                         agent.inject_plasticity(obs_dim, num_actions, args)).to(device)
                 optimizer = make_optimizer(agent.trainable_parameters(), args, trac_active)
                 l2_init_reference = [p.detach().clone() for p in agent.trainable_parameters()]
             if args.optimizer == "trac" and not trac_active and update > args.warmstart_updates:
-                # warm start over: TRAC wraps the very Adam that trained so far, from the weights it reached
-                optimizer, trac_active = TRAC(optimizer), True
-            obs_offset = obs_offsets[task]
+                optimizer, trac_active = TRAC(optimizer), True  # the very Adam that warmed up, from the weights reached
             if args.shift == "gravity":  # set every update, since a resumed run may start mid-task
                 for env in envs:
                     env.unwrapped.gravity = float(gravities[task])
 
-            # rollout: one batched policy pass for all envs per step. Episode mode starts fresh episodes every
-            # update; fixed-length mode carries episodes over between updates and resets them as they end.
-            if args.num_steps == 0 or update == first_update:
-                # Seeds of (seed, update, env) alone: a resumed run plays the episodes an uninterrupted one would.
-                # (The three scripts seed their envs in three ways: one way would change every committed run.)
+            # rollout: one policy pass for all envs per step. Episodes are seeded by (seed, update, env) alone, so a
+            # resumed run replays them (the three scripts seed envs three ways: one way changes every committed run)
+            if args.num_steps == 0 or update == run.next_update:
                 for i, env in enumerate(envs):
                     episode_seed = np.random.SeedSequence([args.seed, update, i]).generate_state(1)[0]
                     raw_obs_now[i], _ = env.reset(seed=int(episode_seed))
-                running_returns[:] = 0.0
-            active, lengths = np.ones(args.num_envs, dtype=bool), np.full(args.num_envs, horizon)
-            finished_returns = []
+            active, lengths, finished_returns = np.ones(args.num_envs, dtype=bool), np.full(args.num_envs, horizon), []
             with torch.inference_mode():
                 for step in range(horizon):
-                    obs_buf[step] = raw_obs_now + obs_offset
+                    obs_buf[step] = raw_obs_now + obs_offsets[task]
                     logprobs = torch.log_softmax(agent.policy(torch.from_numpy(obs_buf[step]).to(device)), dim=-1)
                     if not torch.isfinite(logprobs).all():  # on CUDA, multinomial would die with a device-side assert
                         raise FloatingPointError("the policy's logits are not finite (the updates diverged)")
@@ -614,13 +555,11 @@ if __name__ == "__main__":
                     logprobs_buf[step] = logprobs.gather(1, actions)[:, 0].cpu().numpy()
                     actions_buf[step] = actions[:, 0].cpu().numpy()
                     for i in np.flatnonzero(active):
-                        raw_obs, reward, terminated, truncated, _ = envs[i].step(actions_buf[step, i])
-                        next_obs_buf[step, i], rewards_buf[step, i] = raw_obs + obs_offset, reward
+                        raw_obs, reward, terminated, truncated, info = envs[i].step(actions_buf[step, i])
+                        next_obs_buf[step, i], rewards_buf[step, i] = raw_obs + obs_offsets[task], reward
                         terminated_buf[step, i], dones_buf[step, i] = terminated, terminated or truncated
-                        running_returns[i] += reward
                         if terminated or truncated:
-                            finished_returns.append(float(running_returns[i]))
-                            running_returns[i] = 0.0
+                            finished_returns.append(float(info["episode"]["r"]))
                             if args.num_steps == 0:  # episode mode: the env idles until the next update
                                 active[i], lengths[i] = False, step + 1
                                 continue
@@ -637,10 +576,8 @@ if __name__ == "__main__":
                 values, next_values = agent.value(obs).squeeze(-1), agent.value(next_obs).squeeze(-1)
                 rewards = rewards * args.reward_scale
                 advantages = compute_gae(rewards, values, next_values, terminated, dones, args.gamma, args.gae_lambda)
-                if args.value_target == "reward-to-go":
-                    returns = discounted_reward_to_go(rewards, next_values, terminated, dones, args.gamma)
-                else:
-                    returns = advantages + values
+                returns = (discounted_reward_to_go(rewards, next_values, terminated, dones, args.gamma)
+                           if args.value_target == "reward-to-go" else advantages + values)
             valid = torch.from_numpy(np.arange(num_rows)[:, None] < lengths[None, :]).to(device)
             b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values = (
                 tensor[valid] for tensor in (obs, actions, logprobs, advantages, returns, values))
@@ -698,10 +635,13 @@ if __name__ == "__main__":
                       "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean, "learning_rate": optimizer.param_groups[0]["lr"],
                       "nonfinite_steps": optimizer.nonfinite_steps if isinstance(optimizer, TRAC) else None}
             if task_starts and args.shift == "observation":
-                fields["obs_offset"] = obs_offset.tolist()
+                fields["obs_offset"] = obs_offsets[task].tolist()
             if task_starts and args.shift == "gravity":
                 fields["gravity"] = float(gravities[task])
-            run.log_update(task, batch_size, finished_returns, optimizer_scale(optimizer), fields, checkpoint_state)
+            scale = float(optimizer.scale) if isinstance(optimizer, TRAC) else None  # TRAC's S; None for plain Adam
+            if "_mechanic" in optimizer.state:  # Mechanic's sum of s, from its first step on
+                scale = float(optimizer.state["_mechanic"]["s"].sum())
+            run.log_update(task, batch_size, finished_returns, scale, fields, checkpoint_state)
             if run.stop_requested:
                 break
         for env in envs:
