@@ -1,10 +1,8 @@
 """Lifelong PPO on Atari: each task is a different game with the same number of actions.
 
-The games play one after the other (cycling when --num-tasks exceeds them) on ale-py's C++ vector environment,
-with the minimal action set. The defaults are the official code's setup and PPO, raw rewards included (a new
-game shifts the reward scale too, which the paper counts as part of the shift); --raw-pixels and
---reset-every-rollout give two more of its choices. A resumed run restores all but the emulators' state: the envs
-start fresh episodes at the current game.
+The games play in turn (cycling when --num-tasks exceeds them) on ale-py's C++ vector env, minimal action set, with
+the official code's setup and PPO by default, raw rewards included (a new game shifts their scale too, which the
+paper counts as part of the shift). A resumed run restores all but the emulators: the envs start fresh episodes.
 
     python ppo_atari_lifelong.py --games Qbert,SpaceInvaders --num-tasks 4 --steps-per-task 1000000
     python ppo_atari_lifelong.py --resume runs/<run name>
@@ -14,13 +12,10 @@ import contextlib
 import dataclasses
 import difflib
 import fcntl
-import functools
 import importlib.metadata
-import itertools
 import json
 import math
 import os
-import random
 import shutil
 import signal
 import subprocess
@@ -44,13 +39,13 @@ GAME_SETS = {
     "atari6": ["BasicMath", "Qbert", "SpaceInvaders", "UpNDown", "Galaxian", "Bowling", "DemonAttack", "NameThisGame"],
     "atari9": ["LostLuggage", "VideoPinball", "BeamRider", "Asterix", "Enduro", "CrazyClimber", "MsPacman", "Koolaid"],
 }
-# ale-py's AtariVectorEnv settings of each --preprocessing.
-PREPROCESSING = {
+PREPROCESSING = {  # ale-py's AtariVectorEnv settings of each --preprocessing
     "official": dict(img_height=210, img_width=160, grayscale=False, stack_num=1, frameskip=4, maxpool=False,
                      noop_max=0, use_fire_reset=False, repeat_action_probability=0.25),
     "deepmind": dict(img_height=84, img_width=84, grayscale=True, stack_num=4, frameskip=4, maxpool=True,
                      noop_max=30, use_fire_reset=True, repeat_action_probability=0.0),
 }
+OBS_SHAPES = {"official": (1, 210, 160, 3), "deepmind": (4, 84, 84)}  # what AtariVectorEnv returns: (stack, H, W[, 3])
 
 
 @dataclasses.dataclass
@@ -70,6 +65,7 @@ class Args:
     """the Weights & Biases project"""
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
+
     # Lifelong schedule
     games: str = "atari6"
     """the games in order: atari6, atari9, or a comma-separated list of ale-py games (Qbert,SpaceInvaders) with one action count"""
@@ -87,6 +83,7 @@ class Args:
     """as the official code: every game restarts at each rollout, and a return is logged at a game over (or truncation) only, as the sum of the segments played since the last one, across rollouts and games"""
     env_threads: int = 0
     """worker threads of the ale-py vector environment; 0 means min(num_envs, CPU count)"""
+
     # Optimizer
     optimizer: Literal["adam", "trac"] = "trac"
     """adam: Adam alone; trac: TRAC wrapping the same Adam"""
@@ -100,6 +97,7 @@ class Args:
     """with trac: plain Adam for this many env steps (rounded up to updates), then TRAC from the weights reached"""
     warmstart_fresh_adam: bool = True
     """at the end of a warm start, TRAC wraps a fresh Adam (the official code); off: the warm-started one"""
+
     # PPO
     num_envs: int = 8
     """parallel environments"""
@@ -127,6 +125,7 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """global gradient norm clip; 0 disables clipping"""
+
     # Run bookkeeping
     run_dir: Optional[str] = None
     """where metrics.jsonl, summary.json and checkpoint.pt go; default runs/<run name>"""
@@ -136,7 +135,6 @@ class Args:
     """continue the run in this run dir with its own flags (only --cuda, --track, the W&B names and --checkpoint-every may change)"""
 
 
-@functools.lru_cache
 def resolve_games(spec: str) -> tuple:
     """The games as (CamelCase name, ale-py ROM id) pairs, and their common action count."""
     names = list(GAME_SETS[spec]) if spec in GAME_SETS else [name.strip() for name in spec.split(",") if name.strip()]
@@ -150,9 +148,8 @@ def resolve_games(spec: str) -> tuple:
     for name in names:
         rom_id = rom_by_key.get(name.replace("_", "").lower())
         if rom_id is None:
-            close = difflib.get_close_matches(name, camel_case.values(), n=3)
-            hint = f" (did you mean {', '.join(close)}?)" if close else ""
-            refuse(f"unknown game {name!r}: not an ale-py ROM{hint}")
+            close = ", ".join(difflib.get_close_matches(name, camel_case.values(), n=3))
+            refuse(f"unknown game {name!r}: not an ale-py ROM" + (f" (did you mean {close}?)" if close else ""))
         games.append((camel_case[rom_id], rom_id))
         ale = ale_py.ALEInterface()  # one emulator, no threads: cheaper than a vector env for the action count
         ale.loadROM(str(roms.get_rom_path(rom_id)))
@@ -161,13 +158,6 @@ def resolve_games(spec: str) -> tuple:
         listed = ", ".join(f"{name}={count}" for name, count in counts.items())
         refuse(f"the games differ in action count ({listed}); one policy head needs one count")
     return tuple(games), next(iter(counts.values()))
-
-
-def observation_shape(args: Args) -> tuple:
-    """One observation as AtariVectorEnv gives it: (stack, height, width), plus 3 colours unless gray."""
-    settings = PREPROCESSING[args.preprocessing]
-    shape = (settings["stack_num"], settings["img_height"], settings["img_width"])
-    return shape if settings["grayscale"] else shape + (3,)
 
 
 def validate_args(args: Args) -> dict:
@@ -195,27 +185,24 @@ def validate_args(args: Args) -> dict:
     if args.warmstart_steps >= num_tasks * (args.steps_per_task // batch_size) * batch_size:
         refuse(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
     # An emulator holds about 2.2 MiB, the rollout uint8 observations, a minibatch's passes ~100 floats per input value.
-    frame, minibatch_size = math.prod(observation_shape(args)), batch_size // args.num_minibatches
+    frame, minibatch_size = math.prod(OBS_SHAPES[args.preprocessing]), batch_size // args.num_minibatches
     return {f"--num-envs {args.num_envs}": args.num_envs * 4 * 2**20,
             f"--num-envs {args.num_envs} x --num-steps {args.num_steps}": (batch_size + minibatch_size * 400) * frame,
             f"--num-tasks {num_tasks}": num_tasks * 2**10}  # a task's counters: 1 KiB
 
 
 def make_envs(rom_id: str, args: Args, seed_rng: np.random.Generator):
-    # SAME_STEP autoreset: a done step already holds the next episode's first observation, so every transition
-    # is real. Raw rewards: the score is logged. batch_size 0 (= num_envs): env i in row i, whatever thread ends first.
+    # SAME_STEP autoreset: a done step holds the next episode's first observation; env i stays in row i (batch_size 0)
     envs = AtariVectorEnv(rom_id, args.num_envs, num_threads=args.env_threads, autoreset_mode=AutoresetMode.SAME_STEP,
                           reward_clipping=False, max_num_frames_per_episode=args.max_episode_frames,
                           **PREPROCESSING[args.preprocessing])
-    # Seeds from a checkpointed generator: a resumed run starts new episodes, not replays (the other scripts'
-    # way, seeds from where the run is, would change the numbers).
+    # seeds from a checkpointed generator (the other scripts' way, from where the run is, would change the numbers)
     obs, _ = envs.reset(seed=seed_rng.integers(0, 2**31 - 1, size=args.num_envs))
     return envs, obs
 
 
 class RewardNormalizer:
-    """The official code's VecNormalize(ob=False) reward filter: rewards divided by the running std of each env's
-    0.99-discounted return (zeroed at its episode's end; over all envs and steps), clipped to +-10."""
+    """The official VecNormalize(ob=False): rewards / the running std of 0.99-discounted returns, clipped to +-10."""
 
     def __init__(self, num_envs: int, gamma: float = 0.99, clip: float = 10.0, epsilon: float = 1e-8):
         self.returns, self.mean, self.var, self.count = np.zeros(num_envs), 0.0, 1.0, 1e-4
@@ -264,8 +251,7 @@ class ConvSequence(nn.Module):
         super().__init__()
         self.conv = init_layer(nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1))
         self.pool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
-        self.res0 = ResidualBlock(out_channels)
-        self.res1 = ResidualBlock(out_channels)
+        self.res0, self.res1 = ResidualBlock(out_channels), ResidualBlock(out_channels)
 
     def forward(self, x):
         return self.res1(self.res0(self.pool(self.conv(x))))
@@ -326,9 +312,34 @@ def refuse(message: str) -> None:
     sys.exit(2)
 
 
-def check_args(args) -> None:
-    """Refuse non-finite numbers, seeds numpy cannot take, what validate_args refuses, and sizes that need more
-    memory than the machine has: validate_args returns {the flags behind a size: its bytes}."""
+def parse_cli():
+    """(args, checkpoint, the metrics rows to keep): the command line's flags, or with --resume the run's own, refused in
+    one line when they cannot make a run (validate_args: the script's checks, returning the bytes its sizes need)."""
+    args, checkpoint, kept = tyro.cli(Args), None, []
+    if args.resume is None and args.run_dir is not None:
+        if any(os.path.exists(os.path.join(args.run_dir, name)) for name in RUN_FILES):
+            refuse(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir} or pick another --run-dir")
+    if args.resume is not None:
+        run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
+        if os.path.exists(path):
+            try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
+                checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+                found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
+            except Exception as error:
+                checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
+            if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
+                refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
+        try:  # killed before its first checkpoint, a run starts over with its summary's flags
+            saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
+            if set(saved) != {field.name for field in dataclasses.fields(Args)}:
+                raise KeyError
+        except (OSError, ValueError, KeyError, TypeError):
+            refuse(f"--resume {run_dir}: no run of this version of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
+        args = tyro.cli(Args, default=Args(**{**saved, "resume": run_dir, "run_dir": run_dir}))  # then the command line's
+        for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
+            if getattr(args, name) != saved[name]:
+                refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; --help says "
+                       "which flags may)")
     for name, value in dataclasses.asdict(args).items():
         if isinstance(value, float) and not math.isfinite(value):
             refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
@@ -340,48 +351,18 @@ def check_args(args) -> None:
     if sum(needs.values()) > memory:
         refuse(f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
                f"machine has {memory / 2**30:.1f} GiB")
-
-
-def parse_cli():
-    """(args, checkpoint, the metrics rows to keep): the command line's flags, or with --resume the run's own."""
-    args = tyro.cli(Args)
-    if args.resume is None:
-        check_args(args)
-        if args.run_dir is not None and any(os.path.exists(os.path.join(args.run_dir, f)) for f in RUN_FILES):
-            refuse(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir} or pick another --run-dir")
-        return args, None, []
-    run_dir, checkpoint, path = args.resume, None, os.path.join(args.resume, "checkpoint.pt")
-    if os.path.exists(path):
-        try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-            found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
-        except Exception as error:
-            checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
-        if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
-            refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
-    try:  # killed before its first checkpoint, a run starts over with its summary's flags
-        saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
-        assert set(saved) == {field.name for field in dataclasses.fields(Args)}
-    except (OSError, ValueError, KeyError, TypeError, AssertionError):
-        refuse(f"--resume {run_dir}: no run of this version of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
-    args = tyro.cli(Args, default=Args(**{**saved, "resume": run_dir, "run_dir": run_dir}))  # then the command line's
-    for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
-        if getattr(args, name) != saved[name]:
-            refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}); only "
-                   f"{', '.join('--' + n.replace('_', '-') for n in SAFE_TO_CHANGE_ON_RESUME)} may")
-    check_args(args)
-    kept = []  # rows 1..the checkpoint's update: a hard kill may have left later ones, or torn the last one
-    with contextlib.suppress(OSError, ValueError), open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        kept = [line for line in itertools.islice(f, checkpoint["update"] if checkpoint else 0) if line.endswith("\n")]
-    if checkpoint and len(kept) < checkpoint["update"]:
-        refuse(f"{run_dir}/metrics.jsonl has updates 1-{len(kept)} only, and the checkpoint is at update "
-               f"{checkpoint['update']}: the run's metrics were lost; start it over in a new --run-dir")
+    if checkpoint:  # rows 1..the checkpoint's update: a hard kill may have left later ones, or torn the last one
+        with contextlib.suppress(OSError, ValueError), open(os.path.join(args.resume, "metrics.jsonl")) as f:
+            kept = [line for line in f.readlines()[: checkpoint["update"]] if line.endswith("\n")]
+        if len(kept) < checkpoint["update"]:
+            refuse(f"{args.resume}/metrics.jsonl has updates 1-{len(kept)} only, and the checkpoint is at update "
+                   f"{checkpoint['update']}: the run's metrics were lost; start it over in a new --run-dir")
     return args, checkpoint, kept
 
 
 class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
-    """`with Run(...) as run:` around the loop, which calls run.log_update() once per update (it checkpoints when
-    due) and stops when run.stop_requested; leaving the block saves the last checkpoint and summary.json."""
+    """`with Run(...) as run:` around the loop, which calls run.log_update() every update and stops on stop_requested;
+    leaving the block saves the last checkpoint and summary.json, whatever happened."""
 
     def __init__(self, args, checkpoint, kept_metrics: list, run_name: str, description: dict, total_updates: int):
         # description: the summary's fields that name the run (env_id, num_tasks, the task length)
@@ -404,16 +385,12 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             self.dir, self.path = args.run_dir, {name: os.path.join(args.run_dir, name) for name in RUN_FILES}
             self.lock = os.open(self.dir, os.O_RDONLY)  # held until this process ends, however it ends
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            if args.track:  # on to the run's own W&B run when resumed, or to the one that `wandb agent` names
-                import wandb
+            if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
+                import wandb  # a failed start (no login: W&B's own error) leaves no run behind
 
-                try:  # before the run's files: a failed start leaves no run behind, and the same command then works
-                    wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir, resume="allow",
-                               config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(self.dir)),
-                               id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
-                except Exception as error:  # no login, no network: W&B's own errors run over many lines
-                    refuse(f"--track: W&B did not start ({type(error).__name__}: {str(error).splitlines()[0]}); "
-                           "log in with `wandb login`, or set WANDB_MODE=offline")
+                wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir, resume="allow",
+                           config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(self.dir)),
+                           id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
                 self.wandb, self.wandb_run_id = wandb, wandb.run.id
             self.metrics = open(self.path["metrics.jsonl"], "a")
             self.metrics.truncate(sum(len(line.encode()) for line in kept_metrics))  # to the rows that parse_cli kept
@@ -434,8 +411,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         if self.stop_requested:  # a second signal stops at once
             raise KeyboardInterrupt
         self.stop_requested = signum
-        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)",
-              file=sys.stderr, flush=True)
+        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)", file=sys.stderr)
 
     def restore_rng(self, checkpoint: dict) -> None:  # torch's generators: the scripts draw from no other global one
         torch.set_rng_state(checkpoint["rng"]["torch"])
@@ -443,8 +419,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
 
     def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
-        """A metrics row: counters, the mean return of the episodes that ended in the update's rollout (None if none
-        did) and the script's fields; the progress line; a checkpoint of state() when due."""
+        """A metrics row (episode_return: the mean over the episodes that ended in the rollout); a checkpoint when due."""
         stats, now, self.state = self.stats, time.time(), state
         episode_return = sum(episode_returns) / len(episode_returns) if episode_returns else None
         stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
@@ -471,8 +446,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             self.save(checkpoint=True, completed=False)
 
     def save(self, checkpoint: bool, completed: bool) -> None:
-        """summary.json, after a checkpoint of the script's state, the counters, the args and torch's generators if
-        asked; each written to a .tmp file, then renamed over the last one."""
+        """summary.json, after a checkpoint if asked; each written to a .tmp file, then renamed over the last one."""
         stats = self.stats
         if checkpoint:
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
@@ -494,11 +468,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __exit__(self, error_type, error, traceback):
         """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
         completed = error_type is None and self.stats["updates"] == self.total_updates
-        try:
-            self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed),
-                      completed)
-        except OSError as save_error:  # a full or read-only disk
-            error_type, error, completed = type(save_error), save_error, False
+        self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed), completed)
         self.metrics.close()
         if self.wandb is not None:
             self.wandb.finish(exit_code=0 if error_type is None else 1)
@@ -525,18 +495,15 @@ if __name__ == "__main__":
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     updates_per_task = args.steps_per_task // batch_size
-    total_updates = num_tasks * updates_per_task
+    total_updates = updates_per_task * num_tasks
     warmstart_updates = -(-args.warmstart_steps // batch_size)  # rounded up
-    obs_shape = observation_shape(args)
+    obs_shape = OBS_SHAPES[args.preprocessing]
 
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(args.seed)  # the one global generator the run draws from: envs and tasks have their own
     torch.backends.cudnn.deterministic = args.torch_deterministic
     env_seed_rng = np.random.default_rng(args.seed)
     if args.cuda and not torch.cuda.is_available():
-        print("notice: CUDA not available, running on CPU (an update of the default size takes minutes there)",
-              file=sys.stderr)
+        print("notice: CUDA not available, running on CPU", file=sys.stderr)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
 
     games_label = args.games if args.games in GAME_SETS else "-".join(name for name, _ in games)
@@ -551,9 +518,10 @@ if __name__ == "__main__":
             if args.warmstart_steps > 0 and not args.warmstart_fresh_adam:
                 return TRAC(adam)
             return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps))
+
+        trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         if checkpoint is not None:
             agent.load_state_dict(checkpoint["agent"])
-        trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         optimizer = make_trac() if trac_active else adam
         if checkpoint is not None:
             optimizer.load_state_dict(checkpoint["optimizer"])
@@ -576,12 +544,9 @@ if __name__ == "__main__":
             task = (update - 1) // updates_per_task
             game, rom_id = games[task % len(games)]
             if task != current_task:
-                if envs is not None:  # its worker threads end before the next env's start (the C++ side frees on del)
-                    envs.close()
-                    envs = None
+                envs = None  # frees the last game's emulators and threads (ale-py has no close()) before the next starts
                 envs, obs = make_envs(rom_id, args, env_seed_rng)
-                next_obs = torch.as_tensor(obs, device=device)
-                next_done = torch.zeros(args.num_envs, device=device)
+                next_obs, next_done = torch.as_tensor(obs, device=device), torch.zeros(args.num_envs, device=device)
                 if current_task is None or not args.reset_every_rollout:  # the official logger carries them on
                     episode_returns = np.zeros(args.num_envs)
                 if args.reward_processing == "normalize":  # fresh statistics at each game, or the checkpoint's
@@ -608,10 +573,8 @@ if __name__ == "__main__":
                     obs, reward, terminated, truncated, _ = envs.step(actions)
                     env_time += time.perf_counter() - env_start
                     done = terminated | truncated
-                    if args.reward_processing == "normalize":
-                        learned = normalizer(reward, done)
-                    else:
-                        learned = np.sign(reward) if args.reward_processing == "sign" else reward
+                    learned = normalizer(reward, done) if normalizer is not None else reward
+                    learned = np.sign(learned) if args.reward_processing == "sign" else learned
                     rewards_buf[step] = torch.as_tensor(learned, dtype=torch.float32, device=device)
                     next_obs = torch.as_tensor(obs, device=device)
                     next_done = torch.as_tensor(done, dtype=torch.float32, device=device)
@@ -635,11 +598,8 @@ if __name__ == "__main__":
                     advantages_buf[t] = last_gae
                 returns = advantages_buf + values_buf
             b_obs = obs_buf.reshape((-1,) + obs_shape)
-            b_actions = actions_buf.reshape(-1)
-            b_logprobs = logprobs_buf.reshape(-1)
-            b_advantages = advantages_buf.reshape(-1)
-            b_returns = returns.reshape(-1)
-            b_values = values_buf.reshape(-1)
+            b_actions, b_logprobs, b_advantages, b_returns, b_values = (
+                buf.reshape(-1) for buf in (actions_buf, logprobs_buf, advantages_buf, returns, values_buf))
             if args.norm_adv:  # once over the whole batch, as the official code
                 b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
 

@@ -9,11 +9,9 @@ import copy
 import dataclasses
 import fcntl
 import importlib.metadata
-import itertools
 import json
 import math
 import os
-import random
 import shutil
 import signal
 import subprocess
@@ -33,6 +31,7 @@ from trac import TRAC
 
 @dataclasses.dataclass
 class Args:
+    # Experiment
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment (part of the default run dir)"""
     seed: int = 1
@@ -47,6 +46,8 @@ class Args:
     """the Weights & Biases project"""
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
+
+    # Lifelong schedule
     env_id: str = "CartPole-v1"
     """the environment: CartPole-v1, Acrobot-v1 or LunarLander-v3"""
     num_tasks: int = 10
@@ -59,6 +60,8 @@ class Args:
     """observation shift: std of the normal offsets, or half-width of the uniform ones"""
     shift_distribution: Literal["normal", "uniform"] = "normal"
     """observation shift: offsets ~ Normal(0, scale) (the reference code) or U(-scale, scale)"""
+
+    # Optimizer
     optimizer: Literal["adam", "trac", "mechanic"] = "trac"
     """adam: Adam alone; trac: TRAC wrapping the same Adam; mechanic: Mechanic (mechanic-pytorch, its defaults) wrapping it"""
     learning_rate: float = 0.01
@@ -69,6 +72,8 @@ class Args:
     """with trac: plain Adam for this many updates, then TRAC(the same Adam) from the weights reached"""
     mechanic_store_delta: bool = False
     """with mechanic: store the base displacement (store_delta=True) instead of recovering it as (x - ref)/(sum s + eps)"""
+
+    # PPO
     num_envs: int = 2
     """environments run side by side; in episode mode, the episodes collected per update"""
     num_steps: int = 0
@@ -99,6 +104,8 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.0
     """global gradient norm clip; 0 disables clipping"""
+
+    # Baselines
     activation: Literal["leaky_relu", "relu", "crelu"] = "leaky_relu"
     """hidden activation: LeakyReLU(0.1) (the reference code), ReLU, or CReLU [relu(x), relu(-x)] on 64-unit layers"""
     layer_norm: bool = False
@@ -111,6 +118,8 @@ class Args:
     """privileged: re-initialize networks and optimizer (TRAC's reference point included) at every task start"""
     plasticity_injection: bool = False
     """at every task start after the first, freeze the networks and add fresh copies whose output starts at zero"""
+
+    # Run bookkeeping
     run_dir: Optional[str] = None
     """where metrics.jsonl, summary.json and checkpoint.pt go; default runs/<run name>"""
     checkpoint_every: int = 100
@@ -282,9 +291,34 @@ def refuse(message: str) -> None:
     sys.exit(2)
 
 
-def check_args(args) -> None:
-    """Refuse non-finite numbers, seeds numpy cannot take, what validate_args refuses, and sizes that need more
-    memory than the machine has: validate_args returns {the flags behind a size: its bytes}."""
+def parse_cli():
+    """(args, checkpoint, the metrics rows to keep): the command line's flags, or with --resume the run's own, refused in
+    one line when they cannot make a run (validate_args: the script's checks, returning the bytes its sizes need)."""
+    args, checkpoint, kept = tyro.cli(Args), None, []
+    if args.resume is None and args.run_dir is not None:
+        if any(os.path.exists(os.path.join(args.run_dir, name)) for name in RUN_FILES):
+            refuse(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir} or pick another --run-dir")
+    if args.resume is not None:
+        run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
+        if os.path.exists(path):
+            try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
+                checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+                found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
+            except Exception as error:
+                checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
+            if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
+                refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
+        try:  # killed before its first checkpoint, a run starts over with its summary's flags
+            saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
+            if set(saved) != {field.name for field in dataclasses.fields(Args)}:
+                raise KeyError
+        except (OSError, ValueError, KeyError, TypeError):
+            refuse(f"--resume {run_dir}: no run of this version of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
+        args = tyro.cli(Args, default=Args(**{**saved, "resume": run_dir, "run_dir": run_dir}))  # then the command line's
+        for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
+            if getattr(args, name) != saved[name]:
+                refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; --help says "
+                       "which flags may)")
     for name, value in dataclasses.asdict(args).items():
         if isinstance(value, float) and not math.isfinite(value):
             refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
@@ -296,48 +330,18 @@ def check_args(args) -> None:
     if sum(needs.values()) > memory:
         refuse(f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
                f"machine has {memory / 2**30:.1f} GiB")
-
-
-def parse_cli():
-    """(args, checkpoint, the metrics rows to keep): the command line's flags, or with --resume the run's own."""
-    args = tyro.cli(Args)
-    if args.resume is None:
-        check_args(args)
-        if args.run_dir is not None and any(os.path.exists(os.path.join(args.run_dir, f)) for f in RUN_FILES):
-            refuse(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir} or pick another --run-dir")
-        return args, None, []
-    run_dir, checkpoint, path = args.resume, None, os.path.join(args.resume, "checkpoint.pt")
-    if os.path.exists(path):
-        try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-            found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
-        except Exception as error:
-            checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
-        if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
-            refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
-    try:  # killed before its first checkpoint, a run starts over with its summary's flags
-        saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
-        assert set(saved) == {field.name for field in dataclasses.fields(Args)}
-    except (OSError, ValueError, KeyError, TypeError, AssertionError):
-        refuse(f"--resume {run_dir}: no run of this version of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
-    args = tyro.cli(Args, default=Args(**{**saved, "resume": run_dir, "run_dir": run_dir}))  # then the command line's
-    for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
-        if getattr(args, name) != saved[name]:
-            refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}); only "
-                   f"{', '.join('--' + n.replace('_', '-') for n in SAFE_TO_CHANGE_ON_RESUME)} may")
-    check_args(args)
-    kept = []  # rows 1..the checkpoint's update: a hard kill may have left later ones, or torn the last one
-    with contextlib.suppress(OSError, ValueError), open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        kept = [line for line in itertools.islice(f, checkpoint["update"] if checkpoint else 0) if line.endswith("\n")]
-    if checkpoint and len(kept) < checkpoint["update"]:
-        refuse(f"{run_dir}/metrics.jsonl has updates 1-{len(kept)} only, and the checkpoint is at update "
-               f"{checkpoint['update']}: the run's metrics were lost; start it over in a new --run-dir")
+    if checkpoint:  # rows 1..the checkpoint's update: a hard kill may have left later ones, or torn the last one
+        with contextlib.suppress(OSError, ValueError), open(os.path.join(args.resume, "metrics.jsonl")) as f:
+            kept = [line for line in f.readlines()[: checkpoint["update"]] if line.endswith("\n")]
+        if len(kept) < checkpoint["update"]:
+            refuse(f"{args.resume}/metrics.jsonl has updates 1-{len(kept)} only, and the checkpoint is at update "
+                   f"{checkpoint['update']}: the run's metrics were lost; start it over in a new --run-dir")
     return args, checkpoint, kept
 
 
 class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
-    """`with Run(...) as run:` around the loop, which calls run.log_update() once per update (it checkpoints when
-    due) and stops when run.stop_requested; leaving the block saves the last checkpoint and summary.json."""
+    """`with Run(...) as run:` around the loop, which calls run.log_update() every update and stops on stop_requested;
+    leaving the block saves the last checkpoint and summary.json, whatever happened."""
 
     def __init__(self, args, checkpoint, kept_metrics: list, run_name: str, description: dict, total_updates: int):
         # description: the summary's fields that name the run (env_id, num_tasks, the task length)
@@ -360,16 +364,12 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             self.dir, self.path = args.run_dir, {name: os.path.join(args.run_dir, name) for name in RUN_FILES}
             self.lock = os.open(self.dir, os.O_RDONLY)  # held until this process ends, however it ends
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            if args.track:  # on to the run's own W&B run when resumed, or to the one that `wandb agent` names
-                import wandb
+            if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
+                import wandb  # a failed start (no login: W&B's own error) leaves no run behind
 
-                try:  # before the run's files: a failed start leaves no run behind, and the same command then works
-                    wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir, resume="allow",
-                               config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(self.dir)),
-                               id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
-                except Exception as error:  # no login, no network: W&B's own errors run over many lines
-                    refuse(f"--track: W&B did not start ({type(error).__name__}: {str(error).splitlines()[0]}); "
-                           "log in with `wandb login`, or set WANDB_MODE=offline")
+                wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir, resume="allow",
+                           config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(self.dir)),
+                           id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
                 self.wandb, self.wandb_run_id = wandb, wandb.run.id
             self.metrics = open(self.path["metrics.jsonl"], "a")
             self.metrics.truncate(sum(len(line.encode()) for line in kept_metrics))  # to the rows that parse_cli kept
@@ -390,8 +390,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         if self.stop_requested:  # a second signal stops at once
             raise KeyboardInterrupt
         self.stop_requested = signum
-        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)",
-              file=sys.stderr, flush=True)
+        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)", file=sys.stderr)
 
     def restore_rng(self, checkpoint: dict) -> None:  # torch's generators: the scripts draw from no other global one
         torch.set_rng_state(checkpoint["rng"]["torch"])
@@ -399,8 +398,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
 
     def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
-        """A metrics row: counters, the mean return of the episodes that ended in the update's rollout (None if none
-        did) and the script's fields; the progress line; a checkpoint of state() when due."""
+        """A metrics row (episode_return: the mean over the episodes that ended in the rollout); a checkpoint when due."""
         stats, now, self.state = self.stats, time.time(), state
         episode_return = sum(episode_returns) / len(episode_returns) if episode_returns else None
         stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
@@ -427,8 +425,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             self.save(checkpoint=True, completed=False)
 
     def save(self, checkpoint: bool, completed: bool) -> None:
-        """summary.json, after a checkpoint of the script's state, the counters, the args and torch's generators if
-        asked; each written to a .tmp file, then renamed over the last one."""
+        """summary.json, after a checkpoint if asked; each written to a .tmp file, then renamed over the last one."""
         stats = self.stats
         if checkpoint:
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
@@ -450,11 +447,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __exit__(self, error_type, error, traceback):
         """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
         completed = error_type is None and self.stats["updates"] == self.total_updates
-        try:
-            self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed),
-                      completed)
-        except OSError as save_error:  # a full or read-only disk
-            error_type, error, completed = type(save_error), save_error, False
+        self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed), completed)
         self.metrics.close()
         if self.wandb is not None:
             self.wandb.finish(exit_code=0 if error_type is None else 1)
@@ -476,9 +469,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
 
 if __name__ == "__main__":
     args, checkpoint, kept_metrics = parse_cli()
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(args.seed)  # the one global generator the run draws from: envs and tasks have their own
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.cuda and not torch.cuda.is_available():
         print("notice: CUDA not available, running on CPU", file=sys.stderr)
@@ -607,8 +598,7 @@ if __name__ == "__main__":
                         -mb_advantages * ratio,
                         -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef),
                     ).mean()
-                    # No 0.5 before the squared error (the vision scripts have one): the reference code puts
-                    # it in vf_coef, 0.5.
+                    # no 0.5 before the squared error, unlike the vision scripts: the reference code puts it in vf_coef
                     if args.clip_vloss:
                         v_clipped = b_values[mb] + torch.clamp(new_value - b_values[mb], -args.clip_coef, args.clip_coef)
                         v_loss = torch.max((new_value - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()

@@ -14,11 +14,9 @@ import dataclasses
 import fcntl
 import importlib.metadata
 import io
-import itertools
 import json
 import math
 import os
-import random
 import shutil
 import signal
 import subprocess
@@ -182,8 +180,7 @@ class RewardNormalizer:
     """The official VecNormalize(ob=False): rewards / the running std of 0.99-discounted returns, clipped to +-10."""
 
     def __init__(self, num_envs: int, gamma: float = 0.99, clip: float = 10.0, epsilon: float = 1e-8):
-        self.returns = np.zeros(num_envs)
-        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
+        self.returns, self.mean, self.var, self.count = np.zeros(num_envs), 0.0, 1.0, 1e-4
         self.gamma, self.clip, self.epsilon = gamma, clip, epsilon
 
     def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
@@ -204,14 +201,12 @@ class RewardNormalizer:
         self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
 
 
-def xavier_init(layer: nn.Module) -> nn.Module:
-    nn.init.xavier_uniform_(layer.weight)
-    nn.init.zeros_(layer.bias)
-    return layer
-
-
-def orthogonal_init(layer: nn.Module, gain: float) -> nn.Module:
-    nn.init.orthogonal_(layer.weight, gain)
+def init_layer(layer: nn.Module, gain: Optional[float] = None) -> nn.Module:
+    """Zero biases; Xavier-uniform weights (the IMPALA CNN), or orthogonal ones of this gain (the heads)."""
+    if gain is None:
+        nn.init.xavier_uniform_(layer.weight)
+    else:
+        nn.init.orthogonal_(layer.weight, gain)
     nn.init.zeros_(layer.bias)
     return layer
 
@@ -219,8 +214,8 @@ def orthogonal_init(layer: nn.Module, gain: float) -> nn.Module:
 class ResidualBlock(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
-        self.conv0 = xavier_init(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
-        self.conv1 = xavier_init(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
+        self.conv0 = init_layer(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
+        self.conv1 = init_layer(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
 
     def forward(self, x):
         return x + self.conv1(torch.relu(self.conv0(torch.relu(x))))
@@ -229,7 +224,7 @@ class ResidualBlock(nn.Module):
 class ConvSequence(nn.Module):
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__()
-        self.conv = xavier_init(nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1))
+        self.conv = init_layer(nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1))
         self.pool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
         self.res0, self.res1 = ResidualBlock(out_channels), ResidualBlock(out_channels)
 
@@ -249,9 +244,9 @@ class Agent(nn.Module):
             channels = out_channels
             height, width = (height + 1) // 2, (width + 1) // 2  # the pool's padding keeps the edge rows
         self.network = nn.Sequential(*blocks, nn.ReLU(), nn.Flatten(),
-                                     xavier_init(nn.Linear(channels * height * width, 256)), nn.ReLU())
-        self.actor = orthogonal_init(nn.Linear(256, num_actions), gain=0.01)
-        self.critic = orthogonal_init(nn.Linear(256, 1), gain=1.0)
+                                     init_layer(nn.Linear(channels * height * width, 256)), nn.ReLU())
+        self.actor = init_layer(nn.Linear(256, num_actions), gain=0.01)
+        self.critic = init_layer(nn.Linear(256, 1), gain=1.0)
 
     def features(self, frames):
         return self.network(frames.permute(0, 3, 1, 2).float() / 255.0)
@@ -289,9 +284,34 @@ def refuse(message: str) -> None:
     sys.exit(2)
 
 
-def check_args(args) -> None:
-    """Refuse non-finite numbers, seeds numpy cannot take, what validate_args refuses, and sizes that need more
-    memory than the machine has: validate_args returns {the flags behind a size: its bytes}."""
+def parse_cli():
+    """(args, checkpoint, the metrics rows to keep): the command line's flags, or with --resume the run's own, refused in
+    one line when they cannot make a run (validate_args: the script's checks, returning the bytes its sizes need)."""
+    args, checkpoint, kept = tyro.cli(Args), None, []
+    if args.resume is None and args.run_dir is not None:
+        if any(os.path.exists(os.path.join(args.run_dir, name)) for name in RUN_FILES):
+            refuse(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir} or pick another --run-dir")
+    if args.resume is not None:
+        run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
+        if os.path.exists(path):
+            try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
+                checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+                found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
+            except Exception as error:
+                checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
+            if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
+                refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
+        try:  # killed before its first checkpoint, a run starts over with its summary's flags
+            saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
+            if set(saved) != {field.name for field in dataclasses.fields(Args)}:
+                raise KeyError
+        except (OSError, ValueError, KeyError, TypeError):
+            refuse(f"--resume {run_dir}: no run of this version of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
+        args = tyro.cli(Args, default=Args(**{**saved, "resume": run_dir, "run_dir": run_dir}))  # then the command line's
+        for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
+            if getattr(args, name) != saved[name]:
+                refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; --help says "
+                       "which flags may)")
     for name, value in dataclasses.asdict(args).items():
         if isinstance(value, float) and not math.isfinite(value):
             refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
@@ -303,48 +323,18 @@ def check_args(args) -> None:
     if sum(needs.values()) > memory:
         refuse(f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
                f"machine has {memory / 2**30:.1f} GiB")
-
-
-def parse_cli():
-    """(args, checkpoint, the metrics rows to keep): the command line's flags, or with --resume the run's own."""
-    args = tyro.cli(Args)
-    if args.resume is None:
-        check_args(args)
-        if args.run_dir is not None and any(os.path.exists(os.path.join(args.run_dir, f)) for f in RUN_FILES):
-            refuse(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir} or pick another --run-dir")
-        return args, None, []
-    run_dir, checkpoint, path = args.resume, None, os.path.join(args.resume, "checkpoint.pt")
-    if os.path.exists(path):
-        try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-            found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
-        except Exception as error:
-            checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
-        if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
-            refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
-    try:  # killed before its first checkpoint, a run starts over with its summary's flags
-        saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
-        assert set(saved) == {field.name for field in dataclasses.fields(Args)}
-    except (OSError, ValueError, KeyError, TypeError, AssertionError):
-        refuse(f"--resume {run_dir}: no run of this version of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
-    args = tyro.cli(Args, default=Args(**{**saved, "resume": run_dir, "run_dir": run_dir}))  # then the command line's
-    for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
-        if getattr(args, name) != saved[name]:
-            refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}); only "
-                   f"{', '.join('--' + n.replace('_', '-') for n in SAFE_TO_CHANGE_ON_RESUME)} may")
-    check_args(args)
-    kept = []  # rows 1..the checkpoint's update: a hard kill may have left later ones, or torn the last one
-    with contextlib.suppress(OSError, ValueError), open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        kept = [line for line in itertools.islice(f, checkpoint["update"] if checkpoint else 0) if line.endswith("\n")]
-    if checkpoint and len(kept) < checkpoint["update"]:
-        refuse(f"{run_dir}/metrics.jsonl has updates 1-{len(kept)} only, and the checkpoint is at update "
-               f"{checkpoint['update']}: the run's metrics were lost; start it over in a new --run-dir")
+    if checkpoint:  # rows 1..the checkpoint's update: a hard kill may have left later ones, or torn the last one
+        with contextlib.suppress(OSError, ValueError), open(os.path.join(args.resume, "metrics.jsonl")) as f:
+            kept = [line for line in f.readlines()[: checkpoint["update"]] if line.endswith("\n")]
+        if len(kept) < checkpoint["update"]:
+            refuse(f"{args.resume}/metrics.jsonl has updates 1-{len(kept)} only, and the checkpoint is at update "
+                   f"{checkpoint['update']}: the run's metrics were lost; start it over in a new --run-dir")
     return args, checkpoint, kept
 
 
 class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
-    """`with Run(...) as run:` around the loop, which calls run.log_update() once per update (it checkpoints when
-    due) and stops when run.stop_requested; leaving the block saves the last checkpoint and summary.json."""
+    """`with Run(...) as run:` around the loop, which calls run.log_update() every update and stops on stop_requested;
+    leaving the block saves the last checkpoint and summary.json, whatever happened."""
 
     def __init__(self, args, checkpoint, kept_metrics: list, run_name: str, description: dict, total_updates: int):
         # description: the summary's fields that name the run (env_id, num_tasks, the task length)
@@ -367,16 +357,12 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             self.dir, self.path = args.run_dir, {name: os.path.join(args.run_dir, name) for name in RUN_FILES}
             self.lock = os.open(self.dir, os.O_RDONLY)  # held until this process ends, however it ends
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            if args.track:  # on to the run's own W&B run when resumed, or to the one that `wandb agent` names
-                import wandb
+            if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
+                import wandb  # a failed start (no login: W&B's own error) leaves no run behind
 
-                try:  # before the run's files: a failed start leaves no run behind, and the same command then works
-                    wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir, resume="allow",
-                               config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(self.dir)),
-                               id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
-                except Exception as error:  # no login, no network: W&B's own errors run over many lines
-                    refuse(f"--track: W&B did not start ({type(error).__name__}: {str(error).splitlines()[0]}); "
-                           "log in with `wandb login`, or set WANDB_MODE=offline")
+                wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir, resume="allow",
+                           config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(self.dir)),
+                           id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
                 self.wandb, self.wandb_run_id = wandb, wandb.run.id
             self.metrics = open(self.path["metrics.jsonl"], "a")
             self.metrics.truncate(sum(len(line.encode()) for line in kept_metrics))  # to the rows that parse_cli kept
@@ -397,8 +383,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         if self.stop_requested:  # a second signal stops at once
             raise KeyboardInterrupt
         self.stop_requested = signum
-        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)",
-              file=sys.stderr, flush=True)
+        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)", file=sys.stderr)
 
     def restore_rng(self, checkpoint: dict) -> None:  # torch's generators: the scripts draw from no other global one
         torch.set_rng_state(checkpoint["rng"]["torch"])
@@ -406,8 +391,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
 
     def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
-        """A metrics row: counters, the mean return of the episodes that ended in the update's rollout (None if none
-        did) and the script's fields; the progress line; a checkpoint of state() when due."""
+        """A metrics row (episode_return: the mean over the episodes that ended in the rollout); a checkpoint when due."""
         stats, now, self.state = self.stats, time.time(), state
         episode_return = sum(episode_returns) / len(episode_returns) if episode_returns else None
         stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
@@ -434,8 +418,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             self.save(checkpoint=True, completed=False)
 
     def save(self, checkpoint: bool, completed: bool) -> None:
-        """summary.json, after a checkpoint of the script's state, the counters, the args and torch's generators if
-        asked; each written to a .tmp file, then renamed over the last one."""
+        """summary.json, after a checkpoint if asked; each written to a .tmp file, then renamed over the last one."""
         stats = self.stats
         if checkpoint:
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
@@ -457,11 +440,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __exit__(self, error_type, error, traceback):
         """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
         completed = error_type is None and self.stats["updates"] == self.total_updates
-        try:
-            self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed),
-                      completed)
-        except OSError as save_error:  # a full or read-only disk
-            error_type, error, completed = type(save_error), save_error, False
+        self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed), completed)
         self.metrics.close()
         if self.wandb is not None:
             self.wandb.finish(exit_code=0 if error_type is None else 1)
@@ -489,13 +468,10 @@ if __name__ == "__main__":
     total_updates = updates_per_task * args.num_tasks
     warmstart_updates = -(-args.warmstart_steps // batch_size)  # rounded up
 
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(args.seed)  # the one global generator the run draws from: envs and tasks have their own
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.cuda and not torch.cuda.is_available():
-        print("notice: CUDA not available, running on CPU (an update of the default size takes minutes there)",
-              file=sys.stderr)
+        print("notice: CUDA not available, running on CPU", file=sys.stderr)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
 
     run_name = f"{args.env_id}__{args.exp_name}__{args.optimizer}__{args.seed}__{int(time.time())}"
@@ -629,16 +605,15 @@ if __name__ == "__main__":
             if not all(param.isfinite().all() for param in agent.parameters()):  # before a checkpoint keeps them
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
-            # log
+            # log: one metrics.jsonl row (add a field here to log it)
             fields = {
                 "level": level, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
                 "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean,
                 "learning_rate": optimizer.param_groups[0]["lr"], "raw_reward_mean": raw_reward_sum / batch_size,
                 "learned_reward_mean": float(rewards_buf.mean()),
-                "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
-                "env_time_s": env_time, "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
-                "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None,
-            }
+                "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None, "env_time_s": env_time,
+                "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
+                "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None}
             if (update - 1) % updates_per_task == 0:
                 fields["obs_fingerprint"] = task_fingerprint
             scale = float(optimizer.scale) if trac_active else None

@@ -7,7 +7,6 @@ environment starts; resumes take the run's own flags; no run dir is ever shared 
 The refusal cases of one script run in parallel (most of their time is importing torch).
 """
 
-import json
 import os
 import re
 import shutil
@@ -259,16 +258,18 @@ def test_summaries_share_their_keys(completed_runs):
     assert code["packages"]["torch"] == torch.__version__ and code["packages"]["gymnasium"]
 
 
-def test_track_without_a_wandb_login_is_one_line(tmp_path):
+def test_track_without_a_wandb_login_stops_with_wandbs_error_and_leaves_no_run(tmp_path):
     script = "ppo_procgen_lifelong.py"  # the W&B start is in the shared block: one script shows it
     env = {k: v for k, v in ENV.items() if not k.startswith("WANDB_")}
     env.update(WANDB_MODE="online", WANDB_API_KEY="", HOME=str(tmp_path), WANDB_CONFIG_DIR=str(tmp_path))
-    rc, _, stderr = finish(start(script, *TINY[script], "--no-cuda", "--track", "--run-dir", str(tmp_path / "run"),
-                                 env=env))
-    lines = stderr.strip().splitlines()
-    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: --track: W&B did not start"), stderr[-2000:]
+    flags = [*TINY[script], "--no-cuda", "--track", "--run-dir", str(tmp_path / "run")]
+    rc, _, stderr = finish(start(script, *flags, env=env))
+    # W&B's own error, as the ecosystem has it (the README says so), before any env starts.
+    assert rc == 1 and "wandb login" in stderr.strip().splitlines()[-1], stderr[-2000:]
     # No run files left behind (W&B may leave its logs): the same command works after `wandb login`.
     assert not any((tmp_path / "run" / name).exists() for name in ("metrics.jsonl", "summary.json", "checkpoint.pt"))
+    rc, _, stderr = finish(start(script, *flags[:-3], "--run-dir", str(tmp_path / "run")))  # no --track now
+    assert rc == 0, stderr[-2000:]
 
 
 def test_a_run_dir_in_use_refuses_a_second_process_until_the_first_is_killed(tmp_path):

@@ -23,7 +23,7 @@ import pytest
 import yaml
 from scipy import special
 
-from run_files import ENV, REPO, read_metrics, read_summary
+from run_files import REPO, read_metrics, read_summary
 
 EXPERIMENTS = os.path.join(REPO, "experiments")
 sys.path.insert(0, EXPERIMENTS)

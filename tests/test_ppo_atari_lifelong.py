@@ -265,21 +265,21 @@ def test_the_official_pipeline_by_default(tmp_path):
     gamma 0.999, and a network whose first fully connected layer fits that frame."""
     script = load_script()
     args = script.Args(num_envs=2)
-    assert script.observation_shape(args) == (1, 210, 160, 3)
+    assert script.OBS_SHAPES[args.preprocessing] == (1, 210, 160, 3)
     settings = script.PREPROCESSING[args.preprocessing]
     assert (settings["repeat_action_probability"], settings["noop_max"], settings["use_fire_reset"],
             settings["maxpool"], settings["frameskip"]) == (0.25, 0, False, False, 4)
     assert (args.gamma, args.reward_processing) == (0.999, "raw")
     envs, obs = script.make_envs("qbert", args, np.random.default_rng(0))
     assert obs.shape == (2, 1, 210, 160, 3) and obs.dtype == np.uint8
-    agent = script.Agent(script.observation_shape(args), 6)
+    agent = script.Agent(script.OBS_SHAPES[args.preprocessing], 6)
     assert agent.network[5].in_features == 32 * 27 * 20  # 210 x 160 after three halvings
     _, _, _, value = agent.get_action_and_value(torch.as_tensor(obs))
     assert value.shape == (2,)
     envs.close()
     dm = script.Args(preprocessing="deepmind")
-    assert script.observation_shape(dm) == (4, 84, 84)
-    assert script.Agent(script.observation_shape(dm), 6).network[5].in_features == 32 * 11 * 11
+    assert script.OBS_SHAPES[dm.preprocessing] == (4, 84, 84)
+    assert script.Agent(script.OBS_SHAPES[dm.preprocessing], 6).network[5].in_features == 32 * 11 * 11
     # A tiny run of the default pipeline, with the sign of the rewards for learning.
     flags = [f for f in TINY if f not in ("--preprocessing", "deepmind")]
     flags[flags.index("--num-steps") + 1] = "16"
@@ -315,7 +315,7 @@ def test_raw_pixels_reach_the_network(tiny_runs, tmp_path):
     envs.close()
     assert obs.max() > 1
     for raw_pixels, first_conv_input_max in ((False, obs.max() / 255.0), (True, float(obs.max()))):
-        agent = script.Agent(script.observation_shape(args), 6, raw_pixels)
+        agent = script.Agent(script.OBS_SHAPES[args.preprocessing], 6, raw_pixels)
         seen = []
         agent.network[0].conv.register_forward_pre_hook(lambda module, inputs: seen.append(inputs[0].max().item()))
         agent.get_action_and_value(torch.as_tensor(obs))
