@@ -263,8 +263,7 @@ class Agent(nn.Module):
     def __init__(self, obs_shape: tuple, num_actions: int, raw_pixels: bool = False):
         super().__init__()
         self.pixel_divisor = 1.0 if raw_pixels else 255.0
-        channels = obs_shape[0] * (obs_shape[3] if len(obs_shape) == 4 else 1)
-        height, width = obs_shape[1], obs_shape[2]
+        channels, height, width = obs_shape[0] * math.prod(obs_shape[3:]), obs_shape[1], obs_shape[2]  # stack x colours
         blocks = []
         for out_channels in (16, 32, 32):
             blocks.append(ConvSequence(channels, out_channels))
@@ -515,9 +514,8 @@ if __name__ == "__main__":
         adam = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
         def make_trac():  # TRAC from the weights as they are, around a fresh Adam or the warm-started one
-            if args.warmstart_steps > 0 and not args.warmstart_fresh_adam:
-                return TRAC(adam)
-            return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps))
+            fresh = args.warmstart_steps == 0 or args.warmstart_fresh_adam
+            return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps) if fresh else adam)
 
         trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         if checkpoint is not None:

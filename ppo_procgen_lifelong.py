@@ -482,9 +482,8 @@ if __name__ == "__main__":
         adam = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
         def make_trac():  # TRAC from the weights as they are, around a fresh Adam or the warm-started one
-            if args.warmstart_steps > 0 and not args.warmstart_fresh_adam:
-                return TRAC(adam)
-            return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps))
+            fresh = args.warmstart_steps == 0 or args.warmstart_fresh_adam
+            return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps) if fresh else adam)
 
         trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         if checkpoint is not None:
