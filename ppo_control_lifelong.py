@@ -529,8 +529,8 @@ if __name__ == "__main__":
                 for env in envs:
                     env.unwrapped.gravity = float(gravities[task])
 
-            # rollout: one policy pass for all envs per step. Episodes are seeded by (seed, update, env) alone, so a
-            # resumed run replays them (the three scripts seed envs three ways: one way changes every committed run)
+            # rollout: one policy pass for all envs per step. Episodes are seeded by (seed, update, env), so a resumed
+            # episode-mode run replays them (the scripts seed envs three ways: one way would change every committed run)
             if args.num_steps == 0 or update == run.next_update:
                 for i, env in enumerate(envs):
                     episode_seed = np.random.SeedSequence([args.seed, update, i]).generate_state(1)[0]
