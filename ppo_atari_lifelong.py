@@ -162,24 +162,25 @@ def resolve_games(spec: str) -> tuple:
 
 def validate_args(args: Args) -> dict:
     """Refuse, in one line, flags that cannot make a run; return {the flags behind a size: the bytes it needs}."""
-    rules = [  # (flags, a valid value, the rule)
-        ("num_envs num_steps num_minibatches update_epochs steps_per_task max_episode_frames learning_rate adam_eps "
-         "trac_adam_eps clip_coef", lambda v: v > 0, "must be positive"),
-        ("num_tasks warmstart_steps checkpoint_every env_threads max_grad_norm ent_coef vf_coef", lambda v: v >= 0,
-         "must be >= 0"),
-        ("gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
-        ("max_episode_frames env_threads", lambda v: v <= 2**31 - 1, f"must be at most {2**31 - 1}"),  # ale-py's C ints
-    ]
-    for names, valid, rule in rules:
-        for name in names.split():
-            if not valid(getattr(args, name)):
-                refuse(f"--{name.replace('_', '-')} {rule}, got {getattr(args, name)}")
+    for rule, holds, names in (  # before the checks below, which divide by some of these
+        ("positive", lambda value: value > 0, ("num_envs", "num_steps", "num_minibatches", "update_epochs",
+                                               "steps_per_task", "max_episode_frames", "learning_rate", "adam_eps",
+                                               "trac_adam_eps", "clip_coef")),
+        (">= 0", lambda value: value >= 0, ("num_tasks", "warmstart_steps", "checkpoint_every", "env_threads",
+                                            "ent_coef", "vf_coef", "max_grad_norm")),
+        ("in [0, 1]", lambda value: 0 <= value <= 1, ("gamma", "gae_lambda")),
+        (f"at most {2**31 - 1}", lambda value: value <= 2**31 - 1, ("max_episode_frames", "env_threads")),  # C ints
+    ):
+        for name in names:
+            if not holds(getattr(args, name)):
+                refuse(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
     batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        refuse(f"the batch (num_envs * num_steps = {batch_size}) is not divisible by --num-minibatches {args.num_minibatches}")
+    if batch_size % args.num_minibatches != 0:
+        refuse(f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) "
+               f"is not divisible by --num-minibatches {args.num_minibatches}")
     if args.steps_per_task < batch_size:
-        refuse(f"--steps-per-task {args.steps_per_task} is smaller than one update's batch ({batch_size} steps)")
-    if args.warmstart_steps and args.optimizer != "trac":
+        refuse(f"--steps-per-task {args.steps_per_task} is smaller than one batch ({batch_size} steps)")
+    if args.warmstart_steps > 0 and args.optimizer != "trac":
         refuse("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
     num_tasks = args.num_tasks or len(resolve_games(args.games)[0])
     if args.warmstart_steps >= num_tasks * (args.steps_per_task // batch_size) * batch_size:

@@ -138,14 +138,17 @@ def validate_args(args: Args) -> dict:
     """Refuse, in one line, flags that cannot make a run; return {the flags behind a size: the bytes it needs}."""
     if args.env_id not in ENV_IDS:
         refuse(f"unknown --env-id {args.env_id!r}; choose one of {', '.join(ENV_IDS)}")
-    for rule, holds, names in (
-            ("at least 1", lambda value: value >= 1,
-             ("num_tasks", "updates_per_task", "num_envs", "max_episode_steps", "minibatch_size", "update_epochs")),
-            ("non-negative", lambda value: value >= 0, ("num_steps", "checkpoint_every", "warmstart_updates",
-             "ent_coef", "vf_coef", "max_grad_norm", "shift_scale", "l2_init_coef", "weight_decay")),
-            ("positive", lambda value: value > 0, ("learning_rate", "adam_eps", "clip_coef", "reward_scale"))):
-        for name in (name for name in names if not holds(getattr(args, name))):
-            refuse(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
+    for rule, holds, names in (  # before the checks below, which divide by some of these
+        ("at least 1", lambda value: value >= 1, ("num_tasks", "updates_per_task", "num_envs", "max_episode_steps",
+                                                  "minibatch_size", "update_epochs")),
+        ("non-negative", lambda value: value >= 0, ("num_steps", "checkpoint_every", "warmstart_updates", "ent_coef",
+                                                    "vf_coef", "max_grad_norm", "shift_scale", "l2_init_coef",
+                                                    "weight_decay")),
+        ("positive", lambda value: value > 0, ("learning_rate", "adam_eps", "clip_coef", "reward_scale")),
+    ):
+        for name in names:
+            if not holds(getattr(args, name)):
+                refuse(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
     if not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
         refuse(f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma} and {args.gae_lambda}")
     if args.shift == "gravity" and args.env_id != "CartPole-v1":

@@ -129,7 +129,7 @@ class Args:
 
 
 def validate_args(args: Args) -> dict:
-    """Refuse flags that cannot make a run; return the memory the sizes need, {the flags behind it: bytes}."""
+    """Refuse, in one line, flags that cannot make a run; return {the flags behind a size: the bytes it needs}."""
     if args.env_id not in PROCGEN_GAMES:
         refuse(f"unknown Procgen game {args.env_id!r}; choose one of {', '.join(PROCGEN_GAMES)}")
     for rule, holds, names in (  # before the checks below, which divide by some of these
