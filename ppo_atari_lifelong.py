@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import difflib
 import fcntl
+import functools
 import importlib.metadata
 import json
 import math
@@ -135,6 +136,7 @@ class Args:
     """continue the run in this run dir with its own flags (only --cuda, --track, the W&B names and --checkpoint-every may change)"""
 
 
+@functools.lru_cache  # validate_args and the run both need it: the ROMs are read once
 def resolve_games(spec: str) -> tuple:
     """The games as (CamelCase name, ale-py ROM id) pairs, and their common action count."""
     names = list(GAME_SETS[spec]) if spec in GAME_SETS else [name.strip() for name in spec.split(",") if name.strip()]
