@@ -272,7 +272,7 @@ class Agent(nn.Module):
 # three lifelong scripts (tests/test_bookkeeping.py checks it): a fork edits the algorithm, not this.
 # ==================================================================================================
 SCRIPT = os.path.basename(__file__)
-CHECKPOINT_FORMAT = 3  # raised whenever a checkpoint's contents change; other formats are refused
+CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other formats are refused
 RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
 SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
 PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "tyro")  # in summary.json
@@ -285,12 +285,9 @@ def refuse(message: str) -> None:
 
 
 def parse_cli():
-    """(args, checkpoint, the metrics rows to keep): the command line's flags, or with --resume the run's own, refused in
-    one line when they cannot make a run (validate_args: the script's checks, returning the bytes its sizes need)."""
-    args, checkpoint, kept = tyro.cli(Args), None, []
-    if args.resume is None and args.run_dir is not None:
-        if any(os.path.exists(os.path.join(args.run_dir, name)) for name in RUN_FILES):
-            refuse(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir} or pick another --run-dir")
+    """(args, checkpoint): the command line's flags, or with --resume the run's own, refused in one line when they
+    cannot make a run (validate_args: the script's checks, returning the bytes its sizes need)."""
+    args, checkpoint = tyro.cli(Args), None
     if args.resume is not None:
         run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
         if os.path.exists(path):
@@ -303,15 +300,17 @@ def parse_cli():
                 refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
         try:  # killed before its first checkpoint, a run starts over with its summary's flags
             saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
-            if set(saved) != {field.name for field in dataclasses.fields(Args)}:
-                raise KeyError
+            default = Args(**{**saved, "resume": run_dir, "run_dir": run_dir})  # TypeError: another script's flags
         except (OSError, ValueError, KeyError, TypeError):
-            refuse(f"--resume {run_dir}: no run of this version of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
-        args = tyro.cli(Args, default=Args(**{**saved, "resume": run_dir, "run_dir": run_dir}))  # then the command line's
+            refuse(f"--resume {run_dir}: no run of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
+        args = tyro.cli(Args, default=default)  # the command line's flags over the run's
         for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
             if getattr(args, name) != saved[name]:
-                refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; --help says "
-                       "which flags may)")
+                refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; see --help)")
+        metrics = os.path.join(run_dir, "metrics.jsonl")  # cut to the checkpoint's rows when the run starts
+        if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
+            refuse(f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
+                   "were lost; start it over in a new --run-dir")
     for name, value in dataclasses.asdict(args).items():
         if isinstance(value, float) and not math.isfinite(value):
             refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
@@ -323,49 +322,42 @@ def parse_cli():
     if sum(needs.values()) > memory:
         refuse(f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
                f"machine has {memory / 2**30:.1f} GiB")
-    if checkpoint:  # rows 1..the checkpoint's update: a hard kill may have left later ones, or torn the last one
-        with contextlib.suppress(OSError, ValueError), open(os.path.join(args.resume, "metrics.jsonl")) as f:
-            kept = [line for line in f.readlines()[: checkpoint["update"]] if line.endswith("\n")]
-        if len(kept) < checkpoint["update"]:
-            refuse(f"{args.resume}/metrics.jsonl has updates 1-{len(kept)} only, and the checkpoint is at update "
-                   f"{checkpoint['update']}: the run's metrics were lost; start it over in a new --run-dir")
-    return args, checkpoint, kept
+    return args, checkpoint
 
 
 class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     """`with Run(...) as run:` around the loop, which calls run.log_update() every update and stops on stop_requested;
     leaving the block saves the last checkpoint and summary.json, whatever happened."""
 
-    def __init__(self, args, checkpoint, kept_metrics: list, run_name: str, description: dict, total_updates: int):
+    def __init__(self, args, checkpoint, run_name: str, description: dict, total_updates: int):
         # description: the summary's fields that name the run (env_id, num_tasks, the task length)
         self.args, self.description, self.total_updates, self.state, self.wandb = args, description, total_updates, None, None
         self.stats = checkpoint["stats"] if checkpoint else {"updates": 0, "global_step": 0, "cumulative_reward": 0.0,
             "last_return": 0.0, "last_scale": None, "task_return_sum": [0.0] * description["num_tasks"],
             "task_return_count": [0] * description["num_tasks"], "wall_time_s": 0.0}
         self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
-        git = [subprocess.run(["git", *command], cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True,
-                              text=True).stdout.strip() if shutil.which("git") else ""
-               for command in (["rev-parse", "HEAD"], ["status", "--porcelain", "--untracked-files=no"])]
+        git = shutil.which("git") and subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe",
+            "--always", "--dirty", "--abbrev=40", "--exclude=*"], capture_output=True, text=True).stdout.strip()  # HEAD[-dirty]
         installed = {dist.metadata["Name"].lower(): dist.version for dist in importlib.metadata.distributions()}
-        self.code = {"commit": git[0] or None, "clean": git[1] == "" if git[0] else None,  # which code made the run
+        self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": not git.endswith("-dirty") if git else None,
                      "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
         try:
+            os.makedirs(args.run_dir or "runs", exist_ok=True)
             if args.run_dir is None:  # a dir of its own, even for two identical commands in one second
-                os.makedirs("runs", exist_ok=True)
                 args.run_dir = tempfile.mkdtemp(prefix=run_name + "-", dir="runs")
-            os.makedirs(args.run_dir, exist_ok=True)
             self.dir, self.path = args.run_dir, {name: os.path.join(args.run_dir, name) for name in RUN_FILES}
             self.lock = os.open(self.dir, os.O_RDONLY)  # held until this process ends, however it ends
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if not args.resume and any(os.path.exists(path) for path in self.path.values()):
+                refuse(f"{self.dir} already holds a run; continue it with --resume {self.dir} or pick another --run-dir")
             if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
                 import wandb  # a failed start (no login: W&B's own error) leaves no run behind
-
-                wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir, resume="allow",
-                           config=dataclasses.asdict(args), name=os.path.basename(os.path.normpath(self.dir)),
-                           id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
-                self.wandb, self.wandb_run_id = wandb, wandb.run.id
+                self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir,
+                                        name=os.path.basename(os.path.normpath(self.dir)), config=dataclasses.asdict(args),
+                                        resume="allow", id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
+                self.wandb_run_id = self.wandb.id
             self.metrics = open(self.path["metrics.jsonl"], "a")
-            self.metrics.truncate(sum(len(line.encode()) for line in kept_metrics))  # to the rows that parse_cli kept
+            self.metrics.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
             self.save(checkpoint=False, completed=False)
         except OSError as error:  # a run dir in use, a read-only or full disk, a path through a file
             refuse(f"{args.run_dir} is in use by another process" if isinstance(error, BlockingIOError) else
@@ -387,24 +379,23 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
 
     def restore_rng(self, checkpoint: dict) -> None:  # torch's generators: the scripts draw from no other global one
         torch.set_rng_state(checkpoint["rng"]["torch"])
-        if checkpoint["rng"]["cuda"] is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
+        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"] or [])  # none saved by a run that never used CUDA
 
     def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
         """A metrics row (episode_return: the mean over the episodes that ended in the rollout); a checkpoint when due."""
         stats, now, self.state = self.stats, time.time(), state
-        episode_return = sum(episode_returns) / len(episode_returns) if episode_returns else None
         stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
-        if episode_return is not None:
-            stats["last_return"] = episode_return
-            stats["task_return_sum"][task] += episode_return
+        if episode_returns:  # else the last return counts again in cumulative_reward (the paper's metric)
+            stats["last_return"] = sum(episode_returns) / len(episode_returns)
+            stats["task_return_sum"][task] += stats["last_return"]
             stats["task_return_count"][task] += 1
         stats["cumulative_reward"] += stats["last_return"]
         stats["wall_time_s"] = self.wall_time_before + now - self.started
         self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
         sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
-        row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task,
-               "episode_return": episode_return, "episodes": len(episode_returns), "scale": scale, "sps": sps, **fields}
+        row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task, "episode_return":
+               stats["last_return"] if episode_returns else None, "episodes": len(episode_returns), "scale": scale,
+               "sps": sps, **fields}
         print(json.dumps(row), file=self.metrics, flush=True)
         if self.wandb is not None:
             self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
@@ -420,11 +411,12 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def save(self, checkpoint: bool, completed: bool) -> None:
         """summary.json, after a checkpoint if asked; each written to a .tmp file, then renamed over the last one."""
         stats = self.stats
-        if checkpoint:
+        if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
             torch.save({**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"],
                         "stats": stats, "args": dataclasses.asdict(self.args), "wandb_run_id": self.wandb_run_id,
-                        "rng": {"torch": torch.get_rng_state(), "cuda": cuda}}, self.path["checkpoint.pt"] + ".tmp")
+                        "metrics_bytes": self.metrics.tell(), "rng": {"torch": torch.get_rng_state(), "cuda": cuda}},
+                       self.path["checkpoint.pt"] + ".tmp")
             os.replace(self.path["checkpoint.pt"] + ".tmp", self.path["checkpoint.pt"])
             self.checkpointed = stats["updates"]
         task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
@@ -461,10 +453,9 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
 
 
 if __name__ == "__main__":
-    args, checkpoint, kept_metrics = parse_cli()
+    args, checkpoint = parse_cli()
     batch_size = args.num_envs * args.num_steps
-    minibatch_size = batch_size // args.num_minibatches
-    updates_per_task = args.steps_per_task // batch_size
+    minibatch_size, updates_per_task = batch_size // args.num_minibatches, args.steps_per_task // batch_size
     total_updates = updates_per_task * args.num_tasks
     warmstart_updates = -(-args.warmstart_steps // batch_size)  # rounded up
 
@@ -477,7 +468,7 @@ if __name__ == "__main__":
     run_name = f"{args.env_id}__{args.exp_name}__{args.optimizer}__{args.seed}__{int(time.time())}"
     description = {"env_id": args.env_id, "num_tasks": args.num_tasks, "updates_per_task": updates_per_task,
                    "steps_per_task": args.steps_per_task}
-    with Run(args, checkpoint, kept_metrics, run_name, description, total_updates) as run:
+    with Run(args, checkpoint, run_name, description, total_updates) as run:
         agent = Agent(FRAME_SHAPE, NUM_ACTIONS).to(device)
         adam = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
@@ -605,14 +596,12 @@ if __name__ == "__main__":
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
             # log: one metrics.jsonl row (add a field here to log it)
-            fields = {
-                "level": level, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
-                "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean,
-                "learning_rate": optimizer.param_groups[0]["lr"], "raw_reward_mean": raw_reward_sum / batch_size,
-                "learned_reward_mean": float(rewards_buf.mean()),
-                "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None, "env_time_s": env_time,
-                "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
-                "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None}
+            fields = {"level": level, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
+                      "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean, "learning_rate": optimizer.param_groups[0]["lr"],
+                      "raw_reward_mean": raw_reward_sum / batch_size, "learned_reward_mean": float(rewards_buf.mean()),
+                      "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None, "env_time_s": env_time,
+                      "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
+                      "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None}
             if (update - 1) % updates_per_task == 0:
                 fields["obs_fingerprint"] = task_fingerprint
             scale = float(optimizer.scale) if trac_active else None

@@ -92,7 +92,7 @@ def test_the_bookkeeping_block_is_byte_identical_in_the_three_scripts():
         assert source.count(BLOCK_START) == 1 and source.count(BLOCK_END) == 1, script
         blocks.append(source[source.index(BLOCK_START):source.index(BLOCK_END)])
     assert blocks[0] == blocks[1] == blocks[2]
-    assert 150 < len(blocks[0].splitlines()) <= 205  # the whole block, not a stub; and short
+    assert 150 < len(blocks[0].splitlines()) <= 185  # the whole block, not a stub; and short
 
 
 def test_the_shared_args_have_one_order_and_one_docstring():
@@ -167,10 +167,11 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
         "truncated checkpoint": (["--resume", str(dirs["truncated"])], "cannot be read"),
         "checkpoint of another script": (["--resume", str(dirs["foreign"])], f"checkpoint of {other.name}"),
         "crafted checkpoint": (["--resume", str(dirs["crafted"])], "cannot be read"),
-        "metrics shorter than the checkpoint": (["--resume", str(dirs["short"])], "has updates 1-3 only"),
+        "metrics shorter than the checkpoint": (["--resume", str(dirs["short"])],
+                                                "is shorter than at the checkpoint of update 6"),
         "an episode of 10**12 steps": (tiny + ["--max-episode-steps", str(10**12), "--run-dir", str(fresh)],
                                        "--num-envs 2 x --max-episode-steps 1000000000000 needs about"),
-        "metrics deleted": (["--resume", str(dirs["no metrics"])], "has updates 1-0 only"),
+        "metrics deleted": (["--resume", str(dirs["no metrics"])], "is shorter than at the checkpoint"),
         "empty dir": (["--resume", str(dirs["empty"])], "no run of"),
         "schedule change on resume": (["--resume", str(own), "--num-tasks", "5"], "--num-tasks cannot change"),
         "algorithm change on resume": (["--resume", str(own), "--learning-rate", "0.5"], "--learning-rate cannot change"),
