@@ -7,6 +7,7 @@ environment starts; resumes take the run's own flags; no run dir is ever shared 
 The refusal cases of one script run in parallel (most of their time is importing torch).
 """
 
+import math
 import os
 import re
 import shutil
@@ -323,23 +324,42 @@ def test_a_second_ctrl_c_stops_at_once_in_one_line(tmp_path):
     assert summary["completed"] is False and len(read_metrics(run_dir)) == summary["updates"]
 
 
-@pytest.mark.parametrize("steps_per_update, error", [
-    (["--minibatch-size", "8"], "the weights are not finite"),  # a second Adam step of 1e30 makes them NaN
-    (["--minibatch-size", "1000", "--update-epochs", "1"], "the policy's logits are not finite"),  # one: overflow
-], ids=["weights", "logits"])
-def test_a_diverged_policy_stops_in_one_line_keeping_the_last_checkpoint(steps_per_update, error, tmp_path):
-    script = SCRIPTS[0]  # the control script's checks; the vision scripts' own tests show theirs
+# Adam at lr 1e30 moves every weight by about 1e30 in its first step: a second step in the same update makes
+# the weights NaN (caught after the update); a single step leaves them finite, and the next rollout's logits
+# overflow (caught before sampling, where CUDA would die with a device-side assert).
+DIVERGING = {  # (flags, the error, the last good update)
+    "weights": {"ppo_control_lifelong.py": (["--minibatch-size", "8"], "the weights are not finite", 0),
+                "ppo_procgen_lifelong.py": (["--update-epochs", "1"], "the weights are not finite", 0),
+                "ppo_atari_lifelong.py": ([], "the weights are not finite", 0)},
+    "logits": {"ppo_control_lifelong.py": (["--minibatch-size", "1000", "--update-epochs", "1"],
+                                           "the policy's logits are not finite", 1),
+               "ppo_procgen_lifelong.py": (["--update-epochs", "1", "--num-minibatches", "1"],
+                                           "the policy's logits are not finite", 1),
+               "ppo_atari_lifelong.py": (["--num-minibatches", "1"], "the policy's logits are not finite", 1)},
+}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("case", DIVERGING)
+def test_a_diverged_policy_stops_in_one_line_and_resumes_from_the_last_good_checkpoint(script, case, tmp_path):
+    flags, error, last_good = DIVERGING[case][script]
     run_dir = tmp_path / "run"
-    rc, _, stderr = finish(start(script, *TINY[script], "--no-cuda", "--optimizer", "adam", "--learning-rate", "1e30",
-                                 *steps_per_update, "--checkpoint-every", "1", "--run-dir", str(run_dir)))
+    rc, _, stderr = finish(start(script, *TINY[script], *flags, "--no-cuda", "--optimizer", "adam", "--learning-rate",
+                                 "1e30", "--checkpoint-every", "1", "--run-dir", str(run_dir)))
     lines = stderr.strip().splitlines()
-    assert rc == 1 and len(lines) == 1, stderr[-2000:]
-    summary = read_summary(run_dir)
-    assert summary["completed"] is False and summary["updates"] == len(read_metrics(run_dir)) < UPDATES
-    saved = f"the checkpoint of update {summary['updates']}" if summary["updates"] else "no checkpoint yet"
-    assert lines[0].startswith(f"error: {error} (the updates diverged), in update {summary['updates'] + 1}/{UPDATES}; ")
-    assert f"{saved}: continue with --resume {run_dir}" in lines[0]
-    if summary["updates"]:  # the last checkpoint is the last good update's
+    assert rc == 1 and len(lines) == 1, stderr[-2000:]  # no traceback, no CUDA assert
+    saved = f"the checkpoint of update {last_good}" if last_good else "no checkpoint yet"
+    assert lines[0] == (f"error: {error} (the updates diverged), in update {last_good + 1}/{UPDATES}; {run_dir} "
+                        f"holds its metrics and {saved}: continue with --resume {run_dir}")
+    rows, summary = read_metrics(run_dir), read_summary(run_dir)
+    assert summary["completed"] is False and summary["updates"] == len(rows) == last_good
+    assert all(math.isfinite(row[key]) for row in rows for key in ("policy_loss", "value_loss", "entropy"))
+    if last_good:  # the last checkpoint is the last good update's, and the run resumes from there (to diverge again)
         checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-        assert checkpoint["update"] == summary["updates"]
+        assert checkpoint["update"] == last_good
         assert all(torch.isfinite(weight).all() for weight in checkpoint["agent"].values())
+        rc, _, stderr = finish(start(script, "--resume", str(run_dir), "--no-cuda"))
+        assert rc == 1 and f"resuming {run_dir} after update {last_good}" in stderr
+        assert stderr.strip().splitlines()[-1] == lines[0]
+    else:
+        assert not (run_dir / "checkpoint.pt").exists()

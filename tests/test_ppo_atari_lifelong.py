@@ -393,35 +393,3 @@ def test_reset_every_rollout_restarts_the_games_and_splices_the_returns(tmp_path
         assert row["episode_return"] == pytest.approx(sum(returns) / len(returns))
     # Not vacuous: returns that restarted at each reset would have been logged otherwise.
     assert spliced_returns(events, 64, zero_at_reset=True) != expected
-
-
-@pytest.mark.parametrize("minibatches, error, last_good_update", [
-    ("2", "the weights are not finite (the updates diverged)", 0),
-    ("1", "the policy's logits are not finite (the updates diverged)", 1),
-], ids=["weights", "logits"])
-def test_a_diverged_policy_stops_in_one_line_and_keeps_the_last_good_checkpoint(tmp_path, minibatches, error,
-                                                                                  last_good_update):
-    # Adam at lr 1e30 moves every weight by about 1e30 in its first step: a second step in the same update
-    # makes the weights NaN; a single step leaves them finite, and the next rollout's logits overflow.
-    run_dir = str(tmp_path / "run")
-    flags = [*TINY, "--optimizer", "adam", "--learning-rate", "1e30", "--checkpoint-every", "1", "--run-dir", run_dir]
-    flags[flags.index("--num-minibatches") + 1] = minibatches
-    result = run_script(*flags)
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode == 1 and len(lines) == 1, result.stderr  # no traceback, no CUDA assert
-    assert lines[0].startswith(f"error: {error}, in update {last_good_update + 1}/{UPDATES}; ")
-    assert f"--resume {run_dir}" in lines[0]
-    rows, summary = read_metrics(run_dir), read_summary(run_dir)
-    assert summary["completed"] is False and summary["updates"] == len(rows) == last_good_update
-    assert all(math.isfinite(r[key]) for r in rows for key in ("policy_loss", "value_loss", "entropy"))
-    if last_good_update:
-        checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
-        assert checkpoint["update"] == last_good_update
-        assert all(torch.isfinite(weight).all() for weight in checkpoint["agent"].values())
-        # The run resumes from there (and diverges again, at the same place).
-        result = run_script("--resume", run_dir, "--no-cuda")
-        assert result.returncode == 1
-        assert f"resuming {run_dir} after update {last_good_update}" in result.stderr
-        assert result.stderr.strip().splitlines()[-1] == lines[0]
-    else:
-        assert not os.path.exists(os.path.join(run_dir, "checkpoint.pt"))

@@ -294,35 +294,3 @@ def test_heads_are_orthogonal_with_the_official_gains():
     assert agent.actor.bias.abs().max() == 0 and agent.critic.bias.abs().max() == 0
     assert agent.network[5].in_features == 32 * 8 * 8
     assert script.Args().gamma == 0.999 and script.Args().reward_processing == "normalize"
-
-
-@pytest.mark.parametrize("minibatches, error, last_good_update", [
-    ("2", "the weights are not finite (the updates diverged)", 0),
-    ("1", "the policy's logits are not finite (the updates diverged)", 1),
-], ids=["weights", "logits"])
-def test_a_diverged_policy_stops_in_one_line_and_keeps_the_last_good_checkpoint(tmp_path, minibatches, error,
-                                                                                  last_good_update):
-    # Adam at lr 1e30 moves every weight by about 1e30 in its first step: a second step in the same update
-    # makes the weights NaN; a single step leaves them finite, and the next rollout's logits overflow.
-    run_dir = tmp_path / "run"
-    flags = [*TINY, "--optimizer", "adam", "--learning-rate", "1e30", "--checkpoint-every", "1",
-             "--update-epochs", "1", "--num-minibatches", minibatches]
-    rc, _, stderr = finish(start(run_dir, *flags))
-    lines = stderr.strip().splitlines()
-    assert rc == 1 and len(lines) == 1, stderr  # no traceback, no CUDA assert
-    total = UPDATES_PER_TASK * NUM_TASKS
-    assert lines[0].startswith(f"error: {error}, in update {last_good_update + 1}/{total}; ")
-    assert f"--resume {run_dir}" in lines[0]
-    rows, summary = read_metrics(run_dir), read_summary(run_dir)
-    assert summary["completed"] is False and summary["updates"] == len(rows) == last_good_update
-    assert all(math.isfinite(r[key]) for r in rows for key in ("policy_loss", "value_loss", "entropy"))
-    if last_good_update:
-        checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-        assert checkpoint["update"] == last_good_update
-        assert all(torch.isfinite(weight).all() for weight in checkpoint["agent"].values())
-        # The run resumes from there (and diverges again, at the same place).
-        rc, _, stderr = finish(start(run_dir, "--resume", str(run_dir), "--no-cuda"))
-        assert rc == 1 and f"resuming {run_dir} after update {last_good_update}" in stderr
-        assert stderr.strip().splitlines()[-1] == lines[0]
-    else:
-        assert not (run_dir / "checkpoint.pt").exists()
