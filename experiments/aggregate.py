@@ -1,7 +1,7 @@
 """Print the paper's Table 1 (cumulative reward per env and method) as markdown, from run dirs.
 
     python experiments/aggregate.py runs/sweep --scale 1e5 [--per-task] [--include-incomplete] \
-        [--methods adam,trac,crelu]
+        [--methods adam,trac,crelu] [--difference]
     python experiments/aggregate.py runs/sweep --best-setting adamw    # "<env> <weight decay>" lines
 
 Every folder under the roots that holds summary.json and metrics.jsonl (or metrics.jsonl.gz, as
@@ -285,6 +285,30 @@ def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int,
     return "\n".join(out)
 
 
+def difference_table(runs: list, groups: dict, methods: list, scale: float, decimals: int, ours: str) -> str:
+    """`ours` minus each other method: the difference of the mean cumulative rewards over seeds and its 95%
+    confidence interval, Welch's (unequal variances, Welch-Satterthwaite degrees of freedom)."""
+    others, rows = [m for m in methods if m != ours], []
+    sums = {key: [cumulative_reward(run.rows) / scale for run in members] for key, members in groups.items()}
+    for env in ordered_envs(runs):
+        row, mine = [env], sums.get((env, ours), [])
+        for other in others:
+            theirs = sums.get((env, other), [])
+            if len(mine) < 2 or len(theirs) < 2:
+                row.append("–")
+                continue
+            low, high = stats.ttest_ind(mine, theirs, equal_var=False).confidence_interval(0.95)
+            row.append(f"{np.mean(mine) - np.mean(theirs):+.{decimals}f} [{low:+.{decimals}f}, {high:+.{decimals}f}] "
+                       f"({len(mine)} vs {len(theirs)})")
+        rows.append(row)
+    scale_text = "" if scale == 1 else f", divided by {scale:g}"
+    return "\n".join([f"### {ours} minus the others: difference of mean cumulative rewards{scale_text} [95% "
+                      "confidence interval] (seeds)", "", markdown_table(["env", *(f"{ours} - {m}" for m in others)],
+                                                                         rows), "",
+                      "The interval is Welch's, as the p-values: scipy.stats.ttest_ind(equal_var=False)"
+                      ".confidence_interval(0.95); – where either method has fewer than 2 seeds."])
+
+
 def per_task_tables(runs: list, groups: dict, all_methods: list, decimals: int) -> str:
     out = []
     for env in ordered_envs(runs):
@@ -375,6 +399,8 @@ def main() -> None:
     parser.add_argument("--methods", help="only these methods, in this order: adam,trac,l2init-5,...")
     parser.add_argument("--normalized", action="store_true",
                         help="also print the mean normalized reward (the paper's TRAC vs Mechanic table)")
+    parser.add_argument("--difference", action="store_true",
+                        help="also print --ours minus each other method, with a 95%% confidence interval")
     parser.add_argument("--best-setting", metavar="METHOD",
                         help="print only '<env> <value>' lines: the best value of METHOD's swept parameter per env")
     args = parser.parse_args()
@@ -397,6 +423,8 @@ def main() -> None:
     print(table1(runs, groups, methods, args.scale, args.decimals, args.ours, args.baseline))
     if args.normalized:
         print("\n" + normalized_table(runs, groups, methods, args.ours))
+    if args.difference:
+        print("\n" + difference_table(runs, groups, methods, args.scale, args.decimals, args.ours))
     if args.per_task:
         print("\n" + per_task_tables(runs, groups, methods, args.decimals))
 

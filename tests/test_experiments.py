@@ -21,7 +21,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from scipy import special
+from scipy import special, stats
 
 from run_files import REPO, read_metrics, read_summary
 
@@ -300,6 +300,26 @@ def test_normalized_reward_table_by_hand(hand_made_runs):
         assert n == 3 and mean == pytest.approx(np.mean(expected[method]), abs=5e-4)
         assert se == pytest.approx(np.std(expected[method], ddof=1) / math.sqrt(3), abs=5e-4)
     assert float(rows["CartPole-v1"][3]) == pytest.approx(welch_p_by_formula(expected["trac"], expected["adam"]), rel=1e-2)
+
+
+def test_difference_table_gives_welchs_confidence_interval_by_hand(hand_made_runs):
+    out = tool("aggregate.py", hand_made_runs, "--methods", "adam,trac,crelu", "--difference").stdout
+    header, rows = markdown_rows(out, "### trac minus the others")
+    assert header == ["trac - adam", "trac - crelu"]
+    sums = {m: [s for _, s in runs] for m, runs in CARTPOLE.items()}
+    for column, other in ((0, "adam"), (1, "crelu")):
+        a, b = sums["trac"], sums[other]
+        va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+        df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))  # Welch-Satterthwaite
+        difference, half_width = np.mean(a) - np.mean(b), stats.t.ppf(0.975, df) * math.sqrt(va + vb)
+        number = r"([+-][\d.]+)"
+        match = re.fullmatch(rf"{number} \[{number}, {number}\] \((\d+) vs (\d+)\)", rows["CartPole-v1"][column])
+        assert match, rows["CartPole-v1"][column]
+        assert float(match[1]) == pytest.approx(difference, abs=0.006)
+        assert float(match[2]) == pytest.approx(difference - half_width, abs=0.006)
+        assert float(match[3]) == pytest.approx(difference + half_width, abs=0.006)
+        assert (int(match[4]), int(match[5])) == (len(a), len(b))
+    assert rows["Acrobot-v1"][1] == "–"  # no crelu runs there
 
 
 def test_best_setting_is_the_highest_mean_per_env(tmp_path):
