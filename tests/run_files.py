@@ -1,4 +1,4 @@
-"""Readers for a run dir's outputs, shared by the tests of the scripts and of experiments/."""
+"""What the tests share: the environment the scripts run in, waiting for them, and readers for a run dir's outputs."""
 
 import json
 import os
@@ -8,6 +8,12 @@ REPO = Path(__file__).resolve().parents[1]
 # For the scripts run as subprocesses: one torch thread (on a loaded 2-core machine OpenMP's spinning
 # threads can turn seconds into minutes), and W&B offline, so that --track runs without a login.
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+
+
+def finish(process, timeout=300):
+    """Wait for a script started with stdout and stderr piped: (exit code, stdout, stderr)."""
+    stdout, stderr = process.communicate(timeout=timeout)
+    return process.returncode, stdout, stderr
 
 
 def read_metrics(run_dir):

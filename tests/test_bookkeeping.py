@@ -19,7 +19,7 @@ import time
 import pytest
 import torch
 
-from run_files import ENV, REPO, read_metrics, read_summary, untimed
+from run_files import ENV, REPO, finish, read_metrics, read_summary, untimed
 
 SCRIPTS = ("ppo_control_lifelong.py", "ppo_procgen_lifelong.py", "ppo_atari_lifelong.py")
 BLOCK_START = "# Run bookkeeping: run dir, metrics, checkpoint, resume, signals, summary, W&B."
@@ -55,11 +55,6 @@ def command(script, *flags):
 def start(script, *flags, cwd=REPO, env=ENV):
     return subprocess.Popen(command(script, *flags), cwd=cwd, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-
-
-def finish(process, timeout=300):
-    stdout, stderr = process.communicate(timeout=timeout)
-    return process.returncode, stdout, stderr
 
 
 def run_ok(script, *flags, cwd=REPO):

@@ -12,7 +12,7 @@ import zlib
 import numpy as np
 import pytest
 import torch
-from run_files import ENV, REPO, read_metrics, read_summary, untimed, wandb_run_ids  # noqa: E402
+from run_files import ENV, REPO, finish, read_metrics, read_summary, untimed, wandb_run_ids  # noqa: E402
 
 SCRIPT = REPO / "ppo_procgen_lifelong.py"
 
@@ -34,11 +34,6 @@ def start(run_dir, *flags):
         [sys.executable, str(SCRIPT), *flags, "--run-dir", str(run_dir)],
         cwd=run_dir.parent, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-
-
-def finish(process, timeout=120):
-    stdout, stderr = process.communicate(timeout=timeout)
-    return process.returncode, stdout, stderr
 
 
 def first_frame_fingerprint(level):
