@@ -346,8 +346,9 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             "last_return": 0.0, "last_scale": None, "task_return_sum": [0.0] * description["num_tasks"],
             "task_return_count": [0] * description["num_tasks"], "wall_time_s": 0.0}
         self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
-        git = shutil.which("git") and subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe",
-            "--always", "--dirty", "--abbrev=40", "--exclude=*"], capture_output=True, text=True).stdout.strip()  # HEAD[-dirty]
+        git = shutil.which("git") and subprocess.run(  # which code made the run: "<commit>" or "<commit>-dirty"
+            ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40",
+             "--exclude=*"], capture_output=True, text=True).stdout.strip()
         installed = {dist.metadata["Name"].lower(): dist.version for dist in importlib.metadata.distributions()}
         self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": not git.endswith("-dirty") if git else None,
                      "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
@@ -403,9 +404,9 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         stats["wall_time_s"] = self.wall_time_before + now - self.started
         self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
         sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
-        row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task, "episode_return":
-               stats["last_return"] if episode_returns else None, "episodes": len(episode_returns), "scale": scale,
-               "sps": sps, **fields}
+        row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task,
+               "episode_return": stats["last_return"] if episode_returns else None, "episodes": len(episode_returns),
+               "scale": scale, "sps": sps, **fields}
         print(json.dumps(row), file=self.metrics, flush=True)
         if self.wandb is not None:
             self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
