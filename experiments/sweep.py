@@ -391,6 +391,13 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
                 # exactly one SIGINT per Ctrl-C (two would stop a run before it saved a checkpoint).
                 process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                            env=env, start_new_session=True)
+            # On Linux a new session is also a scheduler autogroup of its own, which the sweep's `nice` does
+            # not reach: give it the sweep's niceness, so that `nice -n 19 sweep.py` still yields the CPU.
+            try:
+                with open(f"/proc/{process.pid}/autogroup", "w") as f:
+                    f.write(str(os.nice(0)))
+            except OSError:  # no autogroups here (another OS, or a kernel without them): nice applies as it is
+                pass
             running[process] = [run, state, time.time(), 0]
             report(state, run)
         time.sleep(0.2)

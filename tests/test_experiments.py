@@ -5,6 +5,7 @@ The real runs are short (100 updates of CartPole episodes cut at 20 steps); most
 goes into starting Python and importing torch, so the sweep test runs its two first sweeps at once.
 """
 
+import contextlib
 import glob
 import gzip
 import json
@@ -600,6 +601,28 @@ def test_sweep_skips_completed_resumes_interrupted_starts_over_stale(tmp_path):
     runs = aggregate.load_runs([str(out)])
     assert sorted((run.env, run.method, run.seed) for run in runs) == [("CartPole-v1", "adam", s) for s in (1, 2, 3)]
     assert "3/3 done, 0 failed, 0 left" in result.stdout
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"), reason="a Linux kernel with scheduler autogroups")
+def test_a_niced_sweep_gives_its_runs_its_niceness_in_their_own_sessions(tmp_path):
+    # Each run is a session of its own (for the sweep's signal forwarding), hence an autogroup of its own,
+    # whose nice value, not the process's, sets its share of the CPU against other sessions.
+    out = tmp_path / "sweep"
+    sweep_run = subprocess.Popen(["nice", "-n", "7", sys.executable, os.path.join(EXPERIMENTS, "sweep.py"),
+                                  *map(str, sweep_args(out, "1"))], cwd=REPO, text=True, stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT)
+    run_dir, deadline, seen = str(out / "CartPole-v1" / "adam" / "seed1").encode(), time.time() + 120, []
+    # The sweep sets the run's autogroup just after starting it: watch until it reads nice 7 or the run ends.
+    while sweep_run.poll() is None and not (seen and seen[-1].endswith("nice 7")) and time.time() < deadline:
+        for pid in filter(str.isdigit, os.listdir("/proc")):
+            with contextlib.suppress(OSError), open(f"/proc/{pid}/cmdline", "rb") as cmdline:
+                if run_dir in cmdline.read():  # the run (the sweep's own command line names only --out)
+                    with open(f"/proc/{pid}/autogroup") as autogroup:
+                        seen.append(autogroup.read().strip())
+        time.sleep(0.01)
+    output, _ = sweep_run.communicate(timeout=120)
+    assert sweep_run.returncode == 0, output
+    assert seen and seen[-1].endswith("nice 7"), seen
 
 
 def test_sweep_records_commands_and_refuses_to_reuse_runs_made_with_other_flags(tmp_path):
