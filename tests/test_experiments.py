@@ -609,8 +609,8 @@ def test_a_niced_sweep_gives_its_runs_its_niceness_in_their_own_sessions(tmp_pat
     # whose nice value, not the process's, sets its share of the CPU against other sessions.
     out = tmp_path / "sweep"
     sweep_run = subprocess.Popen(["nice", "-n", "7", sys.executable, os.path.join(EXPERIMENTS, "sweep.py"),
-                                  *map(str, sweep_args(out, "1"))], cwd=REPO, text=True, stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT)
+                                  *map(str, sweep_args(out, "1")), "--updates-per-task", "2"], cwd=REPO, text=True,
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     run_dir, deadline, seen = str(out / "CartPole-v1" / "adam" / "seed1").encode(), time.time() + 120, []
     # The sweep sets the run's autogroup just after starting it: watch until it reads nice 7 or the run ends.
     while sweep_run.poll() is None and not (seen and seen[-1].endswith("nice 7")) and time.time() < deadline:
