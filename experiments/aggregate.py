@@ -253,9 +253,14 @@ def p_text(p: float) -> str:
     return "–" if math.isnan(p) else f"{p:.3g}"
 
 
+def cumulative_sums(groups: dict, scale: float) -> dict:
+    """{(env, method): each run's cumulative reward / scale}, the numbers of every cumulative-reward table."""
+    return {key: [cumulative_reward(run.rows) / scale for run in members] for key, members in groups.items()}
+
+
 def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int, ours: str, baseline: str) -> str:
     envs = ordered_envs(runs)
-    sums = {key: [cumulative_reward(run.rows) / scale for run in members] for key, members in groups.items()}
+    sums = cumulative_sums(groups, scale)
     scale_text = "" if scale == 1 else f" (divided by {scale:g})"
     out = [f"### Cumulative reward{scale_text}: mean ± standard error over seeds (number of seeds)", "",
            markdown_table(["env", *methods], [[env, *(cell(sums.get((env, m), []), decimals) for m in methods)]
@@ -289,7 +294,7 @@ def difference_table(runs: list, groups: dict, methods: list, scale: float, deci
     """`ours` minus each other method: the difference of the mean cumulative rewards over seeds and its 95%
     confidence interval, Welch's (unequal variances, Welch-Satterthwaite degrees of freedom)."""
     others, rows = [m for m in methods if m != ours], []
-    sums = {key: [cumulative_reward(run.rows) / scale for run in members] for key, members in groups.items()}
+    sums = cumulative_sums(groups, scale)
     for env in ordered_envs(runs):
         row, mine = [env], sums.get((env, ours), [])
         for other in others:
