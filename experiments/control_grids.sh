@@ -32,6 +32,8 @@ for lr in 0.001 0.003; do
 done
 # (3) Mechanic storing its base iterate (mechanic-pytorch's store_delta=True), 10 seeds.
 $S $ALL $OUT --methods mechanic_delta --seeds 1-10
+# (1, extended) lr 1e-3 beat 3e-3 on every env, and on LunarLander drew level with TRAC: one step further down.
+$S $ALL $OUT --methods adam_lr --learning-rate 0.0003 --seeds 1-5
 # (2) The gravity shift with Adam at both learning rates of (1); which one the results report (Adam's
 # best lr) is chosen later, from (1)'s runs.
 for lr in 0.001 0.003; do
