@@ -32,13 +32,16 @@ for lr in 0.001 0.003; do
 done
 # (3) Mechanic storing its base iterate (mechanic-pytorch's store_delta=True), 10 seeds.
 $S $ALL $OUT --methods mechanic_delta --seeds 1-10
-# (1, extended) lr 1e-3 beat 3e-3 on every env, and on LunarLander drew level with TRAC: one step further down.
-$S $ALL $OUT --methods adam_lr --learning-rate 0.0003 --seeds 1-5
-# (2) The gravity shift with Adam at both learning rates of (1); which one the results report (Adam's
-# best lr) is chosen later, from (1)'s runs.
-for lr in 0.001 0.003; do
-    $S --envs CartPole-v1 --out results/control-gravity --methods adam_lr --learning-rate $lr --seeds 1-5 \
-        -- --shift gravity
+# (1, extended) lr 1e-3 beat 3e-3 on every env and drew level with TRAC on LunarLander, and 3e-4 beat
+# 1e-3 on CartPole and Acrobot: two steps further down.
+for lr in 0.0003 0.0001; do
+    $S $ALL $OUT --methods adam_lr --learning-rate $lr --seeds 1-5
 done
+# (2) The gravity shift with Adam at lr 1e-3 (CartPole's best of (1)'s first two lrs), then at CartPole's
+# best lr of all of (1)'s (a rerun skips it when that is 1e-3 again).
+GRAVITY="--envs CartPole-v1 --out results/control-gravity --methods adam_lr --seeds 1-5"
+$S $GRAVITY --learning-rate 0.001 -- --shift gravity
+.venv/bin/python experiments/aggregate.py results/control --best-setting adam_lr | grep '^CartPole-v1 ' |
+    while read -r env lr; do $S $GRAVITY --learning-rate "$lr" -- --shift gravity < /dev/null; done
 # (4) TRAC and default Mechanic from 10 to 20 seeds.
 $S $ALL $OUT --methods trac,mechanic --seeds 11-20
