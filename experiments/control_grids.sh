@@ -34,7 +34,7 @@ done
 $S $ALL $OUT --methods mechanic_delta --seeds 1-10
 # (1, extended) lr 1e-3 beat 3e-3 on every env and drew level with TRAC on LunarLander, 3e-4 beat 1e-3
 # on CartPole and Acrobot, and 1e-4 and then 3e-5 beat the lr before them there again: on down until the
-# trend turns (on CartPole at 1e-5; 1e-5 was still the best on Acrobot and LunarLander, hence 3e-6).
+# trend turns (on CartPole at 1e-5, on Acrobot and LunarLander at 3e-6).
 for lr in 0.0003 0.0001 0.00003 0.00001 0.000003; do
     $S $ALL $OUT --methods adam_lr --learning-rate $lr --seeds 1-5
 done
