@@ -1,10 +1,11 @@
 #!/bin/bash
 # Every Gym Control grid behind the README's results (issue 16, then issue 31's), in priority order, into
-# results/control (the gravity shift into results/control-gravity). Run from the repo root after
-# the README's install; rerunning it skips the completed runs and resumes interrupted ones, so it
-# carries the grids across interruptions. Two runs at a time: about a day of this 2-core machine.
-# Then: .venv/bin/python experiments/collect.py results/control results/control (gzips the
-# metrics for committing; the working files are ignored by git).
+# results/control (the gravity shift into results/control-gravity, the held-out lr check into
+# results/control-heldout). Run from the repo root after the README's install; rerunning it skips the
+# completed runs and resumes interrupted ones, so it carries the grids across interruptions. Two runs
+# at a time: about a day of this 2-core machine. Then: .venv/bin/python experiments/collect.py
+# results/control results/control, and the same for the other two roots (gzips the metrics for
+# committing; the working files are ignored by git).
 set -u
 cd "$(dirname "$0")/.."
 S=".venv/bin/python experiments/sweep.py --script ppo_control_lifelong.py --workers ${WORKERS:-2}"
@@ -46,3 +47,8 @@ $S $GRAVITY --learning-rate 0.001 -- --shift gravity
     while read -r env lr; do $S $GRAVITY --learning-rate "$lr" -- --shift gravity < /dev/null; done
 # (4) TRAC and default Mechanic from 10 to 20 seeds.
 $S $ALL $OUT --methods trac,mechanic --seeds 11-20
+# (1, held out) Adam's best lr per env was picked on the seeds it is scored on: score it again on fresh
+# seeds 6-10, in a root of their own so that no table mixes them with the seeds that picked it.
+.venv/bin/python experiments/aggregate.py results/control --best-setting adam_lr | while read -r env lr; do
+    $S --envs "$env" --out results/control-heldout --methods adam_lr --learning-rate "$lr" --seeds 6-10 < /dev/null
+done
