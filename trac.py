@@ -4,6 +4,7 @@
     optimizer = TRAC(torch.optim.Adam(model.parameters(), lr=1e-3))
     optimizer.zero_grad(); loss.backward(); optimizer.step()
     optimizer.scale                      # S, before the clip at 0
+    optimizer.clipped_steps              # steps whose S was below 0, so the weights sat at theta_ref
 
 TRAC wraps a ``torch.optim`` optimizer, the *base* (Adam in the paper), and runs the network at
 theta_ref + max(S, 0) (theta_base - theta_ref): theta_ref is the weights when TRAC is built,
@@ -130,6 +131,7 @@ class TRAC(torch.optim.Optimizer):
         # Step 3's constant eps / erfi(1/sqrt 2) (Alg. 2): a tuner's first output is exactly eps in magnitude.
         self._tuner_gain = self.eps / float(erfi(1.0 / math.sqrt(2.0)))
         self.nonfinite_steps = 0
+        self.clipped_steps = 0
         # A placeholder group: torch.optim.Optimizer wants one, and param_groups is the base's below.
         super().__init__([{"params": []}], base.defaults)
         self.base = base
@@ -201,6 +203,7 @@ class TRAC(torch.optim.Optimizer):
 
         # Steps 3-4 (Alg. 2 per beta_j, then Alg. 1's sum): the tuners turn h_t into S_{t+1}.
         self._update_tuners(h)
+        self.clipped_steps += self._scale < 0.0  # step 5's clip at 0 is about to put the weights at theta_ref
 
         # Step 5 (Alg. 1, the new weights): theta_{t+1} = theta_ref + max(S_{t+1}, 0) (theta_base_{t+1} - theta_ref)
         weight = max(self._scale, 0.0)
@@ -244,6 +247,7 @@ class TRAC(torch.optim.Optimizer):
             "betas": list(self.betas),
             "eps": self.eps,
             "nonfinite_steps": self.nonfinite_steps,
+            "clipped_steps": self.clipped_steps,
         }
 
     def load_state_dict(self, state_dict):
@@ -261,6 +265,7 @@ class TRAC(torch.optim.Optimizer):
         self._sigma = state_dict["sigma"].double().tolist()
         self._scale = float(state_dict["scale"])
         self.nonfinite_steps = int(state_dict["nonfinite_steps"])
+        self.clipped_steps = int(state_dict.get("clipped_steps", 0))  # a state saved before TRAC counted clips: 0
 
     def _check_state(self, state):
         missing = [key for key in _STATE_KEYS if key not in state]

@@ -126,6 +126,12 @@ def test_matches_float64_reference_with_negative_scales(weight_decay):
         scales.append(optimizer.scale)
     assert min(scales) < 0 and max(scales) > 0.5
     assert sum(s < 0 for s in scales) > 100
+    # clipped_steps counts the steps whose new S was clipped at 0; it travels with the state
+    assert optimizer.clipped_steps == sum(s < 0 for s in scales)
+    assert optimizer.state_dict()["clipped_steps"] == optimizer.clipped_steps
+    again = TRAC(torch.optim.SGD(make_params(seed=3), lr=0.05))
+    again.load_state_dict(optimizer.state_dict())
+    assert again.clipped_steps == optimizer.clipped_steps
 
 
 def test_parameters_of_several_dtypes_share_one_scale():
