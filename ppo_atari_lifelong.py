@@ -94,6 +94,10 @@ class Args:
     """Adam's epsilon"""
     trac_adam_eps: float = 1e-8
     """the epsilon of the Adam inside TRAC (the official code: torch's default)"""
+    trac_betas: str = "0.9,0.99,0.999,0.9999,0.99999,0.999999"
+    """with trac: the tuners' discount factors, comma-separated, each in [0, 1)"""
+    trac_eps: float = 1e-8
+    """with trac: the tuners' eps (their output's scale and their denominator's guard)"""
     warmstart_steps: int = 0
     """with trac: plain Adam for this many env steps (rounded up to updates), then TRAC from the weights reached"""
     warmstart_fresh_adam: bool = True
@@ -162,12 +166,20 @@ def resolve_games(spec: str) -> tuple:
     return tuple(games), next(iter(counts.values()))
 
 
+def parse_betas(text: str) -> tuple:
+    """--trac-betas "0.9,0.99" -> (0.9, 0.99); () when it is not a list of numbers."""
+    try:
+        return tuple(float(beta) for beta in text.split(","))
+    except ValueError:
+        return ()
+
+
 def validate_args(args: Args) -> dict:
     """Refuse, in one line, flags that cannot make a run; return {the flags behind a size: the bytes it needs}."""
     for rule, holds, names in (  # before the checks below, which divide by some of these
         ("positive", lambda value: value > 0, ("num_envs", "num_steps", "num_minibatches", "update_epochs",
                                                "steps_per_task", "max_episode_frames", "learning_rate", "adam_eps",
-                                               "trac_adam_eps", "clip_coef")),
+                                               "trac_adam_eps", "trac_eps", "clip_coef")),
         (">= 0", lambda value: value >= 0, ("num_tasks", "warmstart_steps", "checkpoint_every", "env_threads",
                                             "ent_coef", "vf_coef", "max_grad_norm")),
         ("in [0, 1]", lambda value: 0 <= value <= 1, ("gamma", "gae_lambda")),
@@ -184,6 +196,11 @@ def validate_args(args: Args) -> dict:
         refuse(f"--steps-per-task {args.steps_per_task} is smaller than one batch ({batch_size} steps)")
     if args.warmstart_steps > 0 and args.optimizer != "trac":
         refuse("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
+    if not parse_betas(args.trac_betas) or not all(0 <= beta < 1 for beta in parse_betas(args.trac_betas)):
+        refuse(f"--trac-betas must be comma-separated numbers in [0, 1), got {args.trac_betas!r}")
+    for name in ("trac_betas", "trac_eps"):
+        if getattr(args, name) != getattr(Args, name) and args.optimizer != "trac":
+            refuse(f"--{name.replace('_', '-')} needs --optimizer trac, got {args.optimizer}")
     num_tasks = args.num_tasks or len(resolve_games(args.games)[0])
     if args.warmstart_steps >= num_tasks * (args.steps_per_task // batch_size) * batch_size:
         refuse(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
@@ -305,7 +322,7 @@ SCRIPT = os.path.basename(__file__)
 CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other formats are refused
 RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
 SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
-PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "tyro")  # in summary.json
+PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "trac-optimizer", "tyro")
 
 
 def refuse(message: str) -> None:
@@ -369,7 +386,8 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         git = shutil.which("git") and subprocess.run(  # which code made the run: "<commit>" or "<commit>-dirty"
             ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40",
              "--exclude=*"], capture_output=True, text=True).stdout.strip()
-        installed = {dist.metadata["Name"].lower(): dist.version for dist in importlib.metadata.distributions()}
+        installed = {dist.metadata["Name"].lower().replace("_", "-"): dist.version  # trac_optimizer: trac-optimizer
+                     for dist in importlib.metadata.distributions()}
         self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": not git.endswith("-dirty") if git else None,
                      "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
         try:
@@ -510,7 +528,8 @@ if __name__ == "__main__":
 
         def make_trac():  # TRAC from the weights as they are, around a fresh Adam or the warm-started one
             fresh = args.warmstart_steps == 0 or args.warmstart_fresh_adam
-            return TRAC(torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps) if fresh else adam)
+            base = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps) if fresh else adam
+            return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
 
         trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         if checkpoint is not None:
@@ -597,7 +616,7 @@ if __name__ == "__main__":
                 b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
 
             # optimize
-            update_start = time.perf_counter()
+            update_start, clips_before = time.perf_counter(), optimizer.clipped_steps if trac_active else None
             loss_sums = torch.zeros(5, device=device)  # read once per update: minibatches never wait on the host
             for epoch in range(args.update_epochs):
                 permutation = torch.randperm(batch_size, device=device)
@@ -638,7 +657,8 @@ if __name__ == "__main__":
             fields = {"game": game, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
                       "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean, "learning_rate": optimizer.param_groups[0]["lr"],
                       "raw_reward_mean": raw_reward_sum / batch_size, "learned_reward_mean": float(rewards_buf.mean()),
-                      "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None, "env_time_s": env_time,
+                      "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
+                      "scale_clips": optimizer.clipped_steps - clips_before if trac_active else None, "env_time_s": env_time,
                       "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
                       "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None}
             scale = float(optimizer.scale) if trac_active else None

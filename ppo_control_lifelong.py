@@ -62,16 +62,20 @@ class Args:
     """observation shift: offsets ~ Normal(0, scale) (the reference code) or U(-scale, scale)"""
 
     # Optimizer
-    optimizer: Literal["adam", "trac", "mechanic"] = "trac"
-    """adam: Adam alone; trac: TRAC wrapping the same Adam; mechanic: Mechanic (mechanic-pytorch, its defaults) wrapping it"""
+    optimizer: Literal["adam", "trac", "mechanic", "trac-official"] = "trac"
+    """adam: Adam alone; trac: TRAC wrapping the same Adam; mechanic: Mechanic wrapping it; trac-official: the authors' TRAC"""
     learning_rate: float = 0.01
-    """Adam's learning rate (constant: a lifelong run has no end to anneal towards)"""
+    """Adam's learning rate (constant: a lifelong run has no end to anneal towards); 0 with adam: a frozen policy"""
     adam_eps: float = 1e-8
     """Adam's epsilon"""
     warmstart_updates: int = 0
     """with trac: plain Adam for this many updates, then TRAC(the same Adam) from the weights reached"""
     mechanic_store_delta: bool = False
     """with mechanic: store the base displacement (store_delta=True) instead of recovering it as (x - ref)/(sum s + eps)"""
+    trac_betas: str = "0.9,0.99,0.999,0.9999,0.99999,0.999999"
+    """with trac or trac-official: the tuners' discount factors, comma-separated, each in [0, 1)"""
+    trac_eps: float = 1e-8
+    """with trac or trac-official: the tuners' eps (their output's scale and their denominator's guard)"""
 
     # PPO
     num_envs: int = 2
@@ -143,8 +147,8 @@ def validate_args(args: Args) -> dict:
                                                   "minibatch_size", "update_epochs")),
         ("non-negative", lambda value: value >= 0, ("num_steps", "checkpoint_every", "warmstart_updates", "ent_coef",
                                                     "vf_coef", "max_grad_norm", "shift_scale", "l2_init_coef",
-                                                    "weight_decay")),
-        ("positive", lambda value: value > 0, ("learning_rate", "adam_eps", "clip_coef", "reward_scale")),
+                                                    "weight_decay", "learning_rate")),
+        ("positive", lambda value: value > 0, ("adam_eps", "clip_coef", "reward_scale", "trac_eps")),
     ):
         for name in names:
             if not holds(getattr(args, name)):
@@ -153,6 +157,17 @@ def validate_args(args: Args) -> dict:
         refuse(f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma} and {args.gae_lambda}")
     if args.shift == "gravity" and args.env_id != "CartPole-v1":
         refuse(f"--shift gravity needs --env-id CartPole-v1, got {args.env_id}")
+    if args.learning_rate == 0 and args.optimizer != "adam":
+        refuse(f"--learning-rate 0 (a frozen initial policy) needs --optimizer adam, got {args.optimizer}")
+    if not parse_betas(args.trac_betas) or not all(0 <= beta < 1 for beta in parse_betas(args.trac_betas)):
+        refuse(f"--trac-betas must be comma-separated numbers in [0, 1), got {args.trac_betas!r}")
+    uses_trac = args.optimizer in ("trac", "trac-official")
+    for name in ("trac_betas", "trac_eps"):
+        if getattr(args, name) != getattr(Args, name) and not uses_trac:
+            refuse(f"--{name.replace('_', '-')} needs --optimizer trac or trac-official, got {args.optimizer}")
+    if args.warmstart_updates > 0 and args.optimizer == "trac-official":
+        refuse("--warmstart-updates cannot go with --optimizer trac-official: the authors' TRAC is an Adam subclass "
+               "built from the parameters, and cannot wrap the Adam that warmed up")
     if args.warmstart_updates > 0 and args.optimizer != "trac":
         refuse("--warmstart-updates needs --optimizer trac (it is Adam first, then TRAC)")
     total_updates = args.num_tasks * args.updates_per_task
@@ -166,6 +181,14 @@ def validate_args(args: Args) -> dict:
     return {f"--num-envs {args.num_envs}": args.num_envs * 200 * 2**10,
             f"--num-envs {args.num_envs} x {horizon_flag} {horizon}": args.num_envs * horizon * 1000,
             f"--num-tasks {args.num_tasks}": args.num_tasks * 2**10}
+
+
+def parse_betas(text: str) -> tuple:
+    """--trac-betas "0.9,0.99" -> (0.9, 0.99); () when it is not a list of numbers."""
+    try:
+        return tuple(float(beta) for beta in text.split(","))
+    except ValueError:
+        return ()
 
 
 def draw_task_shifts(args: Args, obs_dim: int):
@@ -235,26 +258,72 @@ def make_optimizer(params, args: Args, use_trac: bool):
     if args.optimizer == "mechanic":  # with its authors' defaults
         from mechanic_pytorch import mechanize
         adam_class = mechanize(adam_class, store_delta=args.mechanic_store_delta)
+    if args.optimizer == "trac-official":
+        adam_class = official_trac(adam_class, parse_betas(args.trac_betas), args.trac_eps)
     base = adam_class(params, lr=args.learning_rate, eps=args.adam_eps, weight_decay=args.weight_decay, fused=True)
-    return TRAC(base) if use_trac else base
+    return make_trac(base, args) if use_trac else base
+
+
+def make_trac(base, args: Args) -> TRAC:
+    return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
+
+
+def official_trac(adam_class, betas: tuple, eps: float):
+    """The authors' TRAC (trac-optimizer 0.0.2, as published), which subclasses the Adam class; its per-step log
+    goes to /dev/null, and `clipped_steps` counts the steps after which its S was <= 0 (the weights at theta_ref)."""
+    from trac_optimizer import start_trac
+
+    class OfficialTRAC(start_trac(os.devnull, adam_class, betas=betas, s_prev=eps, eps=eps)):
+        clipped_steps = 0
+
+        def step(self):
+            result = super().step()
+            self.clipped_steps += float(self.state["_trac"]["s"].sum()) <= 0
+            return result
+
+    return OfficialTRAC
+
+
+def scale_and_clips(optimizer) -> tuple:
+    """(S, the steps so far whose S was clipped at 0) of either TRAC; (sum of s, None) of Mechanic; Adam: (None, None)."""
+    if isinstance(optimizer, TRAC):
+        return optimizer.scale, optimizer.clipped_steps
+    if "_trac" in optimizer.state:  # the authors' TRAC, from its first step on
+        return float(optimizer.state["_trac"]["s"].sum()), optimizer.clipped_steps
+    if "_mechanic" in optimizer.state:  # from its first step on
+        return float(optimizer.state["_mechanic"]["s"].sum()), None
+    return None, None
+
+
+# The packages' own state, each a dict keyed partly by Parameter objects (which a resumed process lacks): Mechanic's
+# and the authors' TRAC's. The authors' step counts clipped steps on the object, saved beside.
+PACKAGE_STATES = ("_mechanic", "_trac")
 
 
 def optimizer_state(optimizer) -> dict:
-    """state_dict(), with Mechanic's state (keyed by Parameter objects a resumed process lacks) by position."""
+    """state_dict(), with the packages' states saved by parameter position, and the authors' TRAC's clip count."""
     state, params = optimizer.state_dict(), [p for group in optimizer.param_groups for p in group["params"]]
-    if "_mechanic" in optimizer.state:
-        mechanic = state["state"].pop("_mechanic")
-        state["mechanic"] = {k: v for k, v in mechanic.items() if not isinstance(k, torch.Tensor)}
-        state["mechanic"]["per_parameter"] = [mechanic[p] for p in params]
+    for key in PACKAGE_STATES:
+        if key in optimizer.state:
+            saved = state["state"].pop(key)
+            state[key] = {k: v for k, v in saved.items() if not isinstance(k, torch.Tensor)}
+            state[key]["per_parameter"] = [saved[p] for p in params]
+    if "_trac" in optimizer.state:
+        state["clipped_steps"] = optimizer.clipped_steps
     return state
 
 
 def load_optimizer_state(optimizer, state: dict) -> None:
-    optimizer.load_state_dict({k: v for k, v in state.items() if k != "mechanic"})
-    if "mechanic" in state:
-        params = [p for group in optimizer.param_groups for p in group["params"]]
-        mechanic = {k: v for k, v in state["mechanic"].items() if k != "per_parameter"}
-        optimizer.state["_mechanic"] = {**mechanic, **dict(zip(params, state["mechanic"]["per_parameter"]))}
+    # "mechanic": Mechanic's key in the checkpoints saved before the authors' TRAC joined it
+    state = {("_mechanic" if k == "mechanic" else k): v for k, v in state.items()}
+    optimizer.load_state_dict({k: v for k, v in state.items() if k not in (*PACKAGE_STATES, "clipped_steps")})
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for key in PACKAGE_STATES:
+        if key in state:
+            saved = {k: v for k, v in state[key].items() if k != "per_parameter"}
+            optimizer.state[key] = {**saved, **dict(zip(params, state[key]["per_parameter"]))}
+    if "clipped_steps" in state:
+        optimizer.clipped_steps = state["clipped_steps"]
 
 
 def compute_gae(rewards, values, next_values, terminated, dones, gamma, gae_lambda):
@@ -285,7 +354,7 @@ SCRIPT = os.path.basename(__file__)
 CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other formats are refused
 RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
 SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
-PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "tyro")  # in summary.json
+PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "trac-optimizer", "tyro")
 
 
 def refuse(message: str) -> None:
@@ -349,7 +418,8 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         git = shutil.which("git") and subprocess.run(  # which code made the run: "<commit>" or "<commit>-dirty"
             ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40",
              "--exclude=*"], capture_output=True, text=True).stdout.strip()
-        installed = {dist.metadata["Name"].lower(): dist.version for dist in importlib.metadata.distributions()}
+        installed = {dist.metadata["Name"].lower().replace("_", "-"): dist.version  # trac_optimizer: trac-optimizer
+                     for dist in importlib.metadata.distributions()}
         self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": not git.endswith("-dirty") if git else None,
                      "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
         try:
@@ -520,7 +590,7 @@ if __name__ == "__main__":
                 optimizer = make_optimizer(agent.trainable_parameters(), args, trac_active)
                 l2_init_reference = [p.detach().clone() for p in agent.trainable_parameters()]
             if args.optimizer == "trac" and not trac_active and update > args.warmstart_updates:
-                optimizer, trac_active = TRAC(optimizer), True  # the very Adam that warmed up, from the weights reached
+                optimizer, trac_active = make_trac(optimizer, args), True  # the Adam that warmed up, from its weights
             if args.shift == "gravity":  # set every update, since a resumed run may start mid-task
                 for env in envs:
                     env.unwrapped.gravity = float(gravities[task])
@@ -573,7 +643,7 @@ if __name__ == "__main__":
                 b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std(correction=0) + 1e-5)
 
             # optimize the policy and value networks
-            trainable = agent.trainable_parameters()
+            trainable, clips_before = agent.trainable_parameters(), scale_and_clips(optimizer)[1]
             loss_sums = torch.zeros(5, device=device)
             num_minibatches = 0
             for epoch in range(args.update_epochs):
@@ -620,13 +690,12 @@ if __name__ == "__main__":
             fields = {"batch_size": batch_size, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
                       "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean, "learning_rate": optimizer.param_groups[0]["lr"],
                       "nonfinite_steps": optimizer.nonfinite_steps if isinstance(optimizer, TRAC) else None}
+            scale, clips = scale_and_clips(optimizer)  # TRAC's S, Mechanic's sum of s; None for plain Adam
+            fields["scale_clips"] = None if clips is None else clips - (clips_before or 0)
             if task_starts and args.shift == "observation":
                 fields["obs_offset"] = obs_offsets[task].tolist()
             if task_starts and args.shift == "gravity":
                 fields["gravity"] = float(gravities[task])
-            scale = float(optimizer.scale) if isinstance(optimizer, TRAC) else None  # TRAC's S; None for plain Adam
-            if "_mechanic" in optimizer.state:  # Mechanic's sum of s, from its first step on
-                scale = float(optimizer.state["_mechanic"]["s"].sum())
             run.log_update(task, batch_size, finished_returns, scale, fields, checkpoint_state)
             if run.stop_requested:
                 break

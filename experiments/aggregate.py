@@ -32,7 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from sweep import METHODS, arg_defaults, env_label, method_of, parse_method_specs, suite_of, swept_parameter
+from sweep import (METHODS, arg_defaults, env_label, method_of, parameter_type, parse_method_specs, suite_of,
+                   swept_parameter)
 
 SUITE_ORDER = ("control", "procgen", "atari")
 
@@ -368,9 +369,9 @@ def best_settings(runs: list, name: str) -> dict:
     each env (ties: the smallest value), on the seeds that every value of that env has. So the
     pick is the sweep's and stays put once the winner has been rerun at more seeds."""
     param = swept_parameter(name)
-    if param is None:
-        swept = [method for method in METHODS if swept_parameter(method)]
-        sys.exit(f"error: --best-setting {name!r}: not a method with a swept parameter ({', '.join(swept)})")
+    if param is None or parameter_type(param) is not float:
+        swept = [method for method in METHODS if swept_parameter(method) and parameter_type(swept_parameter(method)) is float]
+        sys.exit(f"error: --best-setting {name!r}: not a method with a swept number ({', '.join(swept)})")
     rewards = {}
     for run in runs:
         if run.method == name or run.method.startswith(name + "-"):

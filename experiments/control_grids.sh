@@ -52,3 +52,16 @@ $S $ALL $OUT --methods trac,mechanic --seeds 11-20
 .venv/bin/python experiments/aggregate.py results/control --best-setting adam_lr | while read -r env lr; do
     $S --envs "$env" --out results/control-heldout --methods adam_lr --learning-rate "$lr" --seeds 6-10 < /dev/null
 done
+# Is TRAC parameter-free, and does ours behave like the authors' TRAC? On the seeds TRAC already has, in
+# priority order: (b) TRAC at base lr 1e-3 (the paper: "negligible differences" from 1e-2), seeds 1-10;
+# (c) the authors' package (trac-optimizer 0.0.2) around the same Adam, seeds 1-10; (d) TRAC's tuner eps
+# and beta grid, seeds 1-5; (e) the metric's floor, the initial policy never trained, seeds 1-5.
+$S $ALL $OUT --methods trac_lr --learning-rate 0.001 --seeds 1-10
+$S $ALL $OUT --methods trac_official --seeds 1-10
+for eps in 0.0001 1e-12; do
+    $S $ALL $OUT --methods trac_eps --trac-eps $eps --seeds 1-5
+done
+for betas in 0.9,0.99,0.999 0.9999,0.99999,0.999999; do
+    $S $ALL $OUT --methods trac_betas --trac-betas $betas --seeds 1-5
+done
+$S $ALL $OUT --methods frozen --seeds 1-5

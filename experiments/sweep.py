@@ -28,11 +28,13 @@ from dataclasses import dataclass
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # A method is an optimizer plus baseline flags. A placeholder {arg} is filled from the sweep's flag of
-# that name (--l2-init-coef, --weight-decay, --learning-rate), with these defaults; such a method's runs
-# are named <method>-<value> unless the value is the default. A parameter without a default
-# (learning_rate) must be given when a method uses it, and its runs always carry the value:
-# adam_lr-0.001.
-METHOD_PARAMETERS = {"l2_init_coef": 1.0, "weight_decay": 0.01, "learning_rate": None}
+# that name (--l2-init-coef, --weight-decay, --learning-rate, --trac-eps, --trac-betas), with these
+# defaults; such a method's runs are named <method>-<value> unless the value is the default. A parameter
+# without a default (learning_rate) must be given when a method uses it, and its runs always carry the
+# value: adam_lr-0.001. A list value names its runs with + for its commas: trac_betas-0.9+0.99+0.999.
+TRAC_BETAS = "0.9,0.99,0.999,0.9999,0.99999,0.999999"  # the scripts' --trac-betas default
+METHOD_PARAMETERS = {"l2_init_coef": 1.0, "weight_decay": 0.01, "learning_rate": None, "trac_eps": 1e-8,
+                     "trac_betas": TRAC_BETAS}
 # New methods go at the end: a method's place in the table is its column and its colour in the plots.
 METHODS = {
     "adam": "--optimizer adam",
@@ -50,6 +52,13 @@ METHODS = {
     "adam_lr": "--optimizer adam --learning-rate {learning_rate}",
     # Mechanic storing its base iterate (mechanic-pytorch's store_delta=True) instead of recovering it.
     "mechanic_delta": "--optimizer mechanic --mechanic-store-delta",
+    # TRAC's own inputs: its base's lr, its tuners' eps and betas; then the authors' TRAC (control only).
+    "trac_lr": "--optimizer trac --learning-rate {learning_rate}",
+    "trac_eps": "--optimizer trac --trac-eps {trac_eps}",
+    "trac_betas": "--optimizer trac --trac-betas {trac_betas}",
+    "trac_official": "--optimizer trac-official",
+    # The metric's floor: the initial policy, never trained (Adam at lr 0).
+    "frozen": "--optimizer adam --learning-rate 0",
 }
 # The saved args (summary.json "args") that tell methods apart, each with its value when a method
 # leaves it alone: the scripts' defaults. A script that lacks one of them runs with its default.
@@ -63,6 +72,8 @@ METHOD_ARG_DEFAULTS = {
     "warmstart_updates": 0,
     "warmstart_steps": 0,
     "mechanic_store_delta": False,
+    "trac_eps": 1e-8,
+    "trac_betas": TRAC_BETAS,
 }
 # Method args whose default differs between the suites (the paper's protocol: Control's lr 0.01,
 # the vision suites' 1e-3), so that a run at its suite's default lr is plain `adam` in every suite.
@@ -86,6 +97,16 @@ STALE_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt", "metrics.jsonl.
 
 def fail(message: str) -> None:
     sys.exit(f"error: {message}")
+
+
+def parameter_type(arg: str):
+    """The type of a method parameter's sweep flag: text for a list (--trac-betas), else a number."""
+    return str if isinstance(METHOD_PARAMETERS[arg], str) else float
+
+
+def value_label(value) -> str:
+    """A method parameter's value in a run's name: 0.001, 1e-08, 0.9+0.99+0.999."""
+    return value.replace(",", "+") if isinstance(value, str) else f"{value:g}"
 
 
 def parse_flags(flags: list) -> dict:
@@ -146,7 +167,10 @@ def method_of(run_args: dict, script: str, custom: dict = None) -> str:
     def value(arg):
         return normalized(run_args.get(arg, defaults.get(arg)))
 
-    for name, flags in [*(custom or {}).items(), *METHODS.items()]:
+    # Custom methods first, then the table's methods that fix every value, then those with a placeholder, so that
+    # frozen (adam at lr 0) is not adam_lr-0.
+    table = sorted(METHODS.items(), key=lambda item: swept_parameter(item[0]) is not None)
+    for name, flags in [*(custom or {}).items(), *table]:
         settings = {**defaults, **parse_flags(shlex.split(flags))}
         filled = [arg for arg, written in settings.items() if placeholder(str(written))]
         if any(arg not in defaults for arg in filled):
@@ -154,7 +178,7 @@ def method_of(run_args: dict, script: str, custom: dict = None) -> str:
         if all(value(arg) != normalized(defaults[arg]) if arg in filled else value(arg) == normalized(written)
                for arg, written in settings.items()):
             if filled and value(filled[0]) != METHOD_PARAMETERS[filled[0]]:
-                return f"{name}-{value(filled[0]):g}"
+                return f"{name}-{value_label(value(filled[0]))}"
             return name
     off_default = [f"{arg}={run_args[arg]}" for arg, default in defaults.items()
                    if value(arg) != normalized(default)]
@@ -457,7 +481,7 @@ def add_grid_arguments(parser: argparse.ArgumentParser, out_help: str) -> None:
     parser.add_argument("--seeds", default="1", help="e.g. 1-5 or 1,3,8")
     parser.add_argument("--out", default="runs/sweep", help=out_help)
     for arg, default in METHOD_PARAMETERS.items():
-        parser.add_argument("--" + arg.replace("_", "-"), type=float, default=default,
+        parser.add_argument("--" + arg.replace("_", "-"), type=parameter_type(arg), default=default,
                             help=f"{{{arg}}} in a method's flags "
                                  + (f"(default {default})" if default is not None else "(no default: a method that uses it needs it)"))
 
@@ -478,7 +502,7 @@ def parse_grid(args: argparse.Namespace) -> tuple:
 def check_parameters(methods: list, custom: dict, parameters: dict) -> None:
     """Every parameter given is positive and finite, and every placeholder of these methods has a value."""
     for arg, value in parameters.items():
-        if value is not None and not 0 < value < float("inf"):
+        if parameter_type(arg) is float and value is not None and not 0 < value < float("inf"):
             fail(f"--{arg.replace('_', '-')} must be positive, got {value}")
     for method in methods:
         for flag in shlex.split(custom[method] if method in custom else METHODS[method]):

@@ -19,7 +19,7 @@ import subprocess
 import sys
 
 from sweep import (METHOD_PARAMETERS, METHODS, check_parameters, check_script_has_flags, clear_stale_files, fail,
-                   plan_run, record_command, resolve_script, run_state)
+                   parameter_type, plan_run, record_command, resolve_script, run_state)
 
 
 def main() -> int:
@@ -30,7 +30,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, required=True)
     parser.add_argument("--out", default="runs/sweep")
     for arg, default in METHOD_PARAMETERS.items():
-        parser.add_argument("--" + arg.replace("_", "-"), type=float, default=default)
+        parser.add_argument("--" + arg.replace("_", "-"), type=parameter_type(arg), default=default)
     parser.add_argument("--extra", default="", help="flags for the script, one string")
     parser.add_argument("--define", default="{}", help='custom methods as JSON: {"name": "--flag value ..."}')
     parser.add_argument("--project", default="trac-lifelong", help="the W&B project (the sweep's)")

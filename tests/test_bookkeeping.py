@@ -99,14 +99,15 @@ def test_the_shared_args_have_one_order_and_one_docstring():
         return re.findall(r"\n    (\w+): .*\n    \"\"\"(.*)\"\"\"", body)
 
     shared = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
-              "optimizer", "learning_rate", "adam_eps", "num_envs", "num_steps", "update_epochs", "gamma",
+              "optimizer", "learning_rate", "adam_eps", "trac_betas", "trac_eps", "num_envs", "num_steps", "update_epochs", "gamma",
               "gae_lambda", "clip_coef", "clip_vloss", "norm_adv", "ent_coef", "vf_coef", "max_grad_norm",
               "run_dir", "checkpoint_every", "resume")
     docs = [dict(fields(script)) for script in SCRIPTS]
     orders = [[name for name, _ in fields(script) if name in shared] for script in SCRIPTS]
     assert orders[0] == orders[1] == orders[2] and len(orders[0]) == len(shared)
     for name in shared:
-        if name not in ("optimizer", "num_envs", "num_steps"):  # control's episode mode and Mechanic say more
+        if name not in ("optimizer", "learning_rate", "trac_betas", "trac_eps", "num_envs", "num_steps"):
+            # control's episode mode, frozen policy, Mechanic and the authors' TRAC say more
             assert docs[0][name] == docs[1][name] == docs[2][name], name
     assert docs[1]["num_steps"] == docs[2]["num_steps"].replace("2000", "1000")
 
@@ -122,7 +123,8 @@ def malicious_checkpoint(path, marker):
 # Refusals whose check is the script's own: its validation, its memory estimate, its warm start and
 # its name in the checkpoint (each also shows that the script refuses before it builds an env).
 SCRIPT_SPECIFIC_REFUSALS = ("non-finite learning rate", "no memory for the size", "warm start longer than the run",
-                            "checkpoint of another script", "negative seed", "seed of 2**32", "a billion tasks")
+                            "checkpoint of another script", "negative seed", "seed of 2**32", "a billion tasks",
+                            "a beta of 1", "betas that are not numbers", "a TRAC flag with adam")
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -157,6 +159,11 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
         "no memory for the size": (tiny + HUGE[script] + ["--run-dir", str(fresh)], "GiB"),
         "warm start longer than the run": (tiny + ["--optimizer", "trac"] + LONG_WARM_START[script]
                                            + ["--run-dir", str(fresh)], "leaves no update for TRAC"),
+        "a beta of 1": (tiny + ["--trac-betas", "0.9,1", "--run-dir", str(fresh)], "--trac-betas must be"),
+        "betas that are not numbers": (tiny + ["--trac-betas", "0.9 0.99", "--run-dir", str(fresh)],
+                                       "--trac-betas must be"),
+        "a TRAC flag with adam": (tiny + ["--optimizer", "adam", "--trac-eps", "1e-4", "--run-dir", str(fresh)],
+                                  "--trac-eps needs --optimizer trac"),
         "run dir through a file": (tiny + ["--run-dir", str(tmp_path / "a_file" / "run")], "cannot write"),
         "run dir holding a run": (tiny + ["--run-dir", str(own)], "already holds a run"),
         "garbage checkpoint": (["--resume", str(dirs["garbage"])], "cannot be read"),
@@ -253,6 +260,16 @@ def test_summaries_share_their_keys(completed_runs):
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     assert code["commit"] == head and isinstance(code["clean"], bool)
     assert code["packages"]["torch"] == torch.__version__ and code["packages"]["gymnasium"]
+    assert code["packages"]["trac-optimizer"] == "0.0.2"  # the authors' TRAC, a baseline of the control script
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_trac_runs_count_the_steps_whose_scale_was_clipped(script, completed_runs):
+    rows = read_metrics(completed_runs[script])  # TRAC, the default optimizer
+    for row in rows:
+        assert isinstance(row["scale_clips"], int) and row["scale_clips"] >= 0, row
+        if row["scale"] < 0:  # S after the update's last step: that step was clipped
+            assert row["scale_clips"] >= 1, row
 
 
 def test_track_without_a_wandb_login_stops_with_wandbs_error_and_leaves_no_run(tmp_path):

@@ -342,14 +342,18 @@ def test_best_setting_is_the_highest_mean_per_env(tmp_path):
             "those that every value has") in result.stderr
     assert "Acrobot-v1: adamw at 0.01 has the highest mean cumulative reward, -300.00 on seed(s) 1," in result.stderr
     refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac", expect_rc=1)
-    assert refused.stderr.strip() == "error: --best-setting 'trac': not a method with a swept parameter (l2init, adamw, adam_lr)"
+    assert refused.stderr.strip() == ("error: --best-setting 'trac': not a method with a swept number (l2init, adamw, "
+                                      "adam_lr, trac_lr, trac_eps)")
+    refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac_betas", expect_rc=1)
+    assert "not a method with a swept number" in refused.stderr
 
 
 def test_method_names_are_shared_between_sweep_and_aggregate():
     # Every table method, written as the sweep passes it, is recognized as itself.
     for name, flags in sweep.METHODS.items():
         flags = sweep.fill_placeholders(flags, {**sweep.METHOD_PARAMETERS, "learning_rate": 0.001})
-        assert sweep.method_of(sweep.parse_flags(flags), CONTROL) == (name if name != "adam_lr" else "adam_lr-0.001")
+        expected = {"adam_lr": "adam_lr-0.001", "trac_lr": "trac_lr-0.001", "trac_eps": "trac", "trac_betas": "trac"}
+        assert sweep.method_of(sweep.parse_flags(flags), CONTROL) == expected.get(name, name)  # eps, betas: defaults
     # Saved args are typed and hold every arg; method args at their defaults do not matter.
     saved = {"optimizer": "adam", "activation": "leaky_relu", "layer_norm": False, "l2_init_coef": 0.0,
              "weight_decay": 0.0, "reset_on_shift": False, "plasticity_injection": False, "learning_rate": 0.01}
@@ -365,6 +369,20 @@ def test_method_names_are_shared_between_sweep_and_aggregate():
     assert sweep.method_of({**saved, "weight_decay": 5.0}, CONTROL) == "adamw-5"
     assert sweep.method_of({**saved, "optimizer": "trac", "weight_decay": 5.0}, CONTROL) == "trac+weight_decay=5.0"
     assert sweep.method_of({**saved, "optimizer": "mechanic"}, CONTROL) == "mechanic"
+    # TRAC's own inputs, the authors' TRAC and the frozen policy (adam at lr 0, not adam_lr-0)
+    assert sweep.method_of({**saved, "optimizer": "trac", "learning_rate": 0.001}, CONTROL) == "trac_lr-0.001"
+    assert sweep.method_of({**saved, "optimizer": "trac", "trac_eps": 1e-4}, CONTROL) == "trac_eps-0.0001"
+    assert sweep.method_of({**saved, "optimizer": "trac", "trac_eps": 1e-12}, CONTROL) == "trac_eps-1e-12"
+    assert sweep.method_of({**saved, "optimizer": "trac", "trac_betas": "0.9,0.99,0.999"},
+                           CONTROL) == "trac_betas-0.9+0.99+0.999"
+    assert sweep.method_of({**saved, "optimizer": "trac", "trac_betas": sweep.TRAC_BETAS}, CONTROL) == "trac"
+    assert sweep.method_of({**saved, "optimizer": "trac-official"}, CONTROL) == "trac_official"
+    assert sweep.method_of({**saved, "learning_rate": 0.0}, CONTROL) == "frozen"
+    assert sweep.method_of({**saved, "learning_rate": 0.001}, CONTROL) == "adam_lr-0.001"
+    betas = sweep.plan_run("python", "ppo_control_lifelong.py", "Acrobot-v1", "trac_betas", 1, "out", [], {},
+                           {**sweep.METHOD_PARAMETERS, "trac_betas": "0.9999,0.99999,0.999999"})
+    assert betas.run_dir == os.path.join("out", "Acrobot-v1", "trac_betas-0.9999+0.99999+0.999999", "seed1")
+    assert betas.start_command[4:8] == ["--optimizer", "trac", "--trac-betas", "0.9999,0.99999,0.999999"]
     custom = {"wd": "--optimizer adam --weight-decay 0.01"}
     assert sweep.method_of({**saved, "weight_decay": 0.01}, CONTROL, custom) == "wd"
     # The sweep's run dirs carry the same names.
@@ -403,8 +421,10 @@ def test_learning_rate_and_mechanic_store_delta_methods_are_named_apart():
     assert sweep.method_of(control, CONTROL) == "adam"
     assert sweep.method_of({**control, "learning_rate": 0.001}, CONTROL) == "adam_lr-0.001"
     assert sweep.method_of({**control, "learning_rate": 3e-3}, CONTROL) == "adam_lr-0.003"
-    # Another method at another lr is not taken for that method at its default lr.
-    assert sweep.method_of({**control, "optimizer": "trac", "learning_rate": 0.001}, CONTROL) == "trac+learning_rate=0.001"
+    # Another method at another lr is not taken for that method at its default lr: TRAC's is trac_lr.
+    assert sweep.method_of({**control, "optimizer": "trac", "learning_rate": 0.001}, CONTROL) == "trac_lr-0.001"
+    assert sweep.method_of({**control, "optimizer": "mechanic", "learning_rate": 0.001},
+                           CONTROL) == "mechanic+learning_rate=0.001"
     # The vision scripts' default lr is 1e-3: their plain runs stay adam and trac.
     for script in ("ppo_procgen_lifelong.py", "ppo_atari_lifelong.py"):
         vision = {"optimizer": "adam", "env_id": "starpilot", "learning_rate": 1e-3, "steps_per_task": 100}
@@ -431,7 +451,7 @@ def test_learning_rate_and_mechanic_store_delta_methods_are_named_apart():
     assert run.run_dir == os.path.join("out", "CartPole-v1", "adam_lr-0.001", "seed3")
     assert run.start_command[2:8] == ["--env-id", "CartPole-v1", "--optimizer", "adam", "--learning-rate", "0.001"]
     run = sweep.plan_run("python", CONTROL, "CartPole-v1", "trac", 1, "out", ["--learning-rate", "0.003"], {}, parameters)
-    assert run.name == "CartPole-v1/trac+learning_rate=0.003/seed1"
+    assert run.name == "CartPole-v1/trac_lr-0.003/seed1"
     run = sweep.plan_run("python", "ppo_procgen_lifelong.py", "starpilot", "adam_lr", 1, "out", [], {}, parameters)
     assert run.name == "starpilot/adam/seed1"  # 1e-3 is plain adam there
     run = sweep.plan_run("python", CONTROL, "CartPole-v1", "mechanic_delta", 1, "out", [], {}, parameters)
@@ -450,10 +470,10 @@ def test_learning_rate_runs_land_in_their_own_dirs_and_are_skipped_when_done(tmp
         tool("sweep.py", "--script", CONTROL, "--envs", "CartPole-v1", "--seeds", "1", "--workers", 1, "--out", out, *grid)
     runs = aggregate.load_runs([str(out)])
     assert sorted((run.method, run.summary["args"]["learning_rate"]) for run in runs) == \
-        [("adam_lr-0.001", 0.001), ("trac+learning_rate=0.003", 0.003)]
+        [("adam_lr-0.001", 0.001), ("trac_lr-0.003", 0.003)]
     assert sorted(path.name for path in (out / "CartPole-v1").iterdir() if path.is_dir()) == \
-        ["adam_lr-0.001", "trac+learning_rate=0.003"]
-    for grid, name in zip(grids, ("adam_lr-0.001", "trac+learning_rate=0.003")):
+        ["adam_lr-0.001", "trac_lr-0.003"]
+    for grid, name in zip(grids, ("adam_lr-0.001", "trac_lr-0.003")):
         plan = tool("sweep.py", "--script", CONTROL, "--envs", "CartPole-v1", "--seeds", "1", "--out", out, "--dry-run",
                     *grid).stdout
         assert plan.strip() == f"# skip CartPole-v1/{name}/seed1: completed"

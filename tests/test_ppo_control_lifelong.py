@@ -224,7 +224,11 @@ def test_cartpole_trac_warmstart_gravity_shift(tmp_path):
     [
         (dict(num_tasks=0), "--num-tasks must be at least 1"),
         (dict(minibatch_size=-1), "--minibatch-size must be at least 1"),
-        (dict(learning_rate=0.0), "--learning-rate must be positive"),
+        (dict(learning_rate=-1e-3), "--learning-rate must be non-negative"),
+        (dict(learning_rate=0.0), "--learning-rate 0 (a frozen initial policy) needs --optimizer adam"),
+        (dict(optimizer="mechanic", trac_betas="0.9,0.99"), "--trac-betas needs --optimizer trac or trac-official"),
+        (dict(trac_eps=0.0), "--trac-eps must be positive"),
+        (dict(optimizer="trac-official", warmstart_updates=5), "cannot wrap the Adam that warmed up"),
         (dict(env_id="MountainCar-v0"), "unknown --env-id"),
         (dict(optimizer="adam", warmstart_updates=5), "--warmstart-updates needs --optimizer trac"),
         (dict(env_id="Acrobot-v1", shift="gravity"), "--shift gravity needs --env-id CartPole-v1"),
@@ -384,3 +388,59 @@ def test_mechanic_logs_its_scale_and_resumes_bit_for_bit(store_delta, tmp_path):
     process.wait(timeout=60)
     run(tmp_path / "killed", ["--resume", str(tmp_path / "killed")])
     assert without_timing(read_metrics(tmp_path / "killed")) == without_timing(rows)
+
+
+def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resumes_bit_for_bit(tmp_path):
+    flags = ["--env-id", "LunarLander-v3", "--optimizer", "trac-official", "--num-tasks", "2", "--updates-per-task",
+             "3"] + TINY
+    run(tmp_path / "whole", flags)
+    rows, summary = check_summary_matches_metrics(tmp_path / "whole", 2, 3)
+    assert summary["optimizer"] == "trac-official" and summary["code"]["packages"]["trac-optimizer"] == "0.0.2"
+    assert sorted(os.listdir(tmp_path / "whole")) == ["checkpoint.pt", "metrics.jsonl", "summary.json"]  # no step log
+    assert all(isinstance(row["scale"], float) for row in rows) and len({row["scale"] for row in rows}) == len(rows)
+    for row in rows:
+        assert isinstance(row["scale_clips"], int) and 0 <= row["scale_clips"], row
+        if row["scale"] <= 0:
+            assert row["scale_clips"] >= 1, row
+    checkpoint = torch.load(tmp_path / "whole" / "checkpoint.pt", weights_only=True)
+    assert checkpoint["optimizer"]["_trac"]["iter_count"] == sum(-(-row["batch_size"] // 32) * 5 for row in rows)
+    ours = tmp_path / "ours"  # the same seed and Adam, our TRAC: another S from the first update on
+    run(ours, [("trac" if flag == "trac-official" else flag) for flag in flags])
+    assert [row["scale"] for row in read_metrics(ours)][0] != rows[0]["scale"]
+    process = subprocess.Popen(command(tmp_path / "killed", flags + ["--checkpoint-every", "2"]),
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    wait_for_lines(tmp_path / "killed" / "metrics.jsonl", 3, process)
+    process.kill()
+    process.wait(timeout=60)
+    run(tmp_path / "killed", ["--resume", str(tmp_path / "killed")])
+    assert without_timing(read_metrics(tmp_path / "killed")) == without_timing(rows)
+
+
+def test_trac_betas_and_eps_reach_trac_in_every_construction(tmp_path):
+    args = script.Args(trac_betas="0.9,0.99,0.999", trac_eps=1e-4)
+    params = [torch.nn.Parameter(torch.zeros(3))]
+    built = script.make_optimizer(params, args, use_trac=True)
+    warm_started = script.make_trac(torch.optim.Adam(params), args)
+    for optimizer in (built, warm_started):
+        assert optimizer.betas == (0.9, 0.99, 0.999) and optimizer.eps == 1e-4
+    official = script.make_optimizer(params, script.Args(optimizer="trac-official", trac_betas="0.9,0.99"), False)
+    params[0].grad = torch.ones(3)
+    official.step()
+    assert official.state["_trac"]["betas"].tolist() == pytest.approx([0.9, 0.99])
+    flags = ["--env-id", "CartPole-v1", "--num-tasks", "2", "--updates-per-task", "2"] + TINY
+    run(tmp_path / "default", flags)
+    run(tmp_path / "three", flags + ["--trac-betas", "0.9,0.99,0.999", "--trac-eps", "1e-4"])
+    assert read_summary(tmp_path / "three")["args"]["trac_betas"] == "0.9,0.99,0.999"
+    scales = [[row["scale"] for row in read_metrics(tmp_path / name)] for name in ("default", "three")]
+    assert scales[0] != scales[1] and all(abs(s) > 1e-6 for s in scales[1])  # eps 1e-4 sets S's size, not 1e-8
+
+
+def test_learning_rate_0_is_a_frozen_initial_policy(tmp_path):
+    flags = ["--env-id", "Acrobot-v1", "--optimizer", "adam", "--learning-rate", "0", "--num-tasks", "2",
+             "--updates-per-task", "2", "--seed", "3"] + TINY
+    run(tmp_path / "frozen", flags)
+    torch.manual_seed(3)  # as the script, before it builds the networks
+    initial = script.Agent(6, 3, script.Args(env_id="Acrobot-v1")).state_dict()
+    final = torch.load(tmp_path / "frozen" / "checkpoint.pt", weights_only=True)["agent"]
+    assert initial.keys() == final.keys() and all(torch.equal(initial[k], final[k]) for k in initial)
+    assert all(row["scale"] is None and row["scale_clips"] is None for row in read_metrics(tmp_path / "frozen"))
