@@ -231,10 +231,66 @@ def mean_se(values) -> tuple:
     return float(values.mean()), float(se)
 
 
-def welch_p(a, b) -> float:
-    if len(a) < 2 or len(b) < 2:
-        return math.nan
-    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+# Seed k gives every method of a script the same shift schedule, the same episode seeds and, where the
+# networks have the same shape, the same initial weights (tests/test_paired_seeds.py checks it), so two
+# methods' runs at one seed are a pair. The rule of every p-value and interval here: pair on the seeds both methods have when there
+# are at least MIN_COMMON_SEEDS of them (the other seeds are dropped, and the tables say how many);
+# otherwise Welch's unpaired test on all the seeds of each; – where that too has fewer than 2 a side.
+MIN_COMMON_SEEDS = 2
+PAIRING_RULE = (f"paired t-test (scipy.stats.ttest_rel) on the seeds both methods have (a seed gives every "
+                f"method the same shift schedule and episode seeds, and the same initial weights where the networks "
+                f"match), when they have at least {MIN_COMMON_SEEDS} "
+                f"in common (a method's other seeds are left out); otherwise Welch's t-test on all their seeds "
+                f"(unequal variances, scipy.stats.ttest_ind(equal_var=False)); – where either side has fewer than 2")
+
+
+@dataclass
+class Comparison:
+    """`mine` minus `theirs` under the pairing rule: test is "paired", "Welch" or None (too few seeds);
+    difference is the paired mean difference over the common seeds, or Welch's difference of the means."""
+    test: object
+    difference: float
+    low: float
+    high: float
+    p: float
+    n_mine: int
+    n_theirs: int
+    n_common: int
+
+    def seeds_text(self) -> str:
+        if self.test == "paired":
+            if self.n_common == self.n_mine == self.n_theirs:
+                return f"paired, {self.n_common} seeds"
+            return f"paired, {self.n_common} seeds of {self.n_mine} vs {self.n_theirs}"
+        return f"Welch, {self.n_mine} vs {self.n_theirs}"
+
+
+def compare(mine: dict, theirs: dict) -> Comparison:
+    """mine, theirs: {seed: value} of two methods in one env (see MIN_COMMON_SEEDS for the rule)."""
+    common = sorted(set(mine) & set(theirs))
+    sizes = (len(mine), len(theirs), len(common))
+    if len(common) >= MIN_COMMON_SEEDS:
+        a, b = [mine[seed] for seed in common], [theirs[seed] for seed in common]
+        result, test, difference = stats.ttest_rel(a, b), "paired", float(np.mean(np.subtract(a, b)))
+    elif len(mine) >= 2 and len(theirs) >= 2:
+        a, b = list(mine.values()), list(theirs.values())
+        result, test, difference = stats.ttest_ind(a, b, equal_var=False), "Welch", float(np.mean(a) - np.mean(b))
+    else:
+        return Comparison(None, math.nan, math.nan, math.nan, math.nan, *sizes)
+    low, high = result.confidence_interval(0.95)
+    return Comparison(test, difference, float(low), float(high), float(result.pvalue), *sizes)
+
+
+def comparison_note(comparisons: list) -> str:
+    """Which of a table's comparisons were paired, on all seeds or fewer, and which were Welch's."""
+    made = [c for c in comparisons if c.test]
+    paired = [c for c in made if c.test == "paired"]
+    dropped = [c for c in paired if not c.n_common == c.n_mine == c.n_theirs]
+    welch = len(made) - len(paired)
+    text = f"Here {len(paired)} of the {len(made)} comparisons are paired"
+    if dropped:
+        text += f" ({len(dropped)} of them on fewer seeds than a method has: {'; '.join(sorted({c.seeds_text() for c in dropped}))})"
+    return text + (f" and {welch} Welch's." if welch else ".")
 
 
 def markdown_table(header: list, rows: list) -> str:
@@ -258,6 +314,11 @@ def cumulative_sums(groups: dict, scale: float) -> dict:
     return {key: [cumulative_reward(run.rows) / scale for run in members] for key, members in groups.items()}
 
 
+def cumulative_sums_by_seed(groups: dict, scale: float) -> dict:
+    """{(env, method): {seed: the run's cumulative reward / scale}}, the numbers the tests pair by seed."""
+    return {key: {run.seed: cumulative_reward(run.rows) / scale for run in members} for key, members in groups.items()}
+
+
 def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int, ours: str, baseline: str) -> str:
     envs = ordered_envs(runs)
     sums = cumulative_sums(groups, scale)
@@ -270,13 +331,15 @@ def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int,
     if ours not in methods or not others:
         return "\n".join(out)
     suites = {run.env: run.suite for run in runs}
-    improvement, rows = {}, []
+    by_seed = cumulative_sums_by_seed(groups, scale)
+    improvement, rows, comparisons = {}, [], []
     for env in envs:
         mine, base = sums.get((env, ours), []), sums.get((env, baseline), [])
         if mine and base and np.mean(base) != 0:
             improvement[env] = (np.mean(mine) - np.mean(base)) / abs(np.mean(base))
-        rows.append([env, f"{improvement[env]:+.1%}" if env in improvement else "–",
-                     *(p_text(welch_p(mine, sums.get((env, m), []))) for m in others)])
+        row = [compare(by_seed.get((env, ours), {}), by_seed.get((env, m), {})) for m in others]
+        comparisons += row
+        rows.append([env, f"{improvement[env]:+.1%}" if env in improvement else "–", *(p_text(c.p) for c in row)])
     for suite in dict.fromkeys(suites[env] for env in envs):
         in_suite = [improvement[env] for env in envs if suites[env] == suite and env in improvement]
         if in_suite:
@@ -285,33 +348,38 @@ def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int,
             markdown_table(["env", f"normalized improvement over {baseline}", *(f"p vs {m}" for m in others)], rows), "",
             f"Normalized improvement: ({ours} - {baseline}) / |{baseline}|, on the mean cumulative rewards over seeds "
             f"of each env; a suite's number is the mean over its envs (the paper reports normalized improvement per "
-            f"suite). p: two-sided Welch's t-test (unequal variances) between the per-seed cumulative rewards of "
-            f"{ours} and the other method, scipy.stats.ttest_ind(equal_var=False); – where either has fewer than 2 seeds."]
+            f"suite). p: two-sided, between the per-seed cumulative rewards of {ours} and the other method: a "
+            f"{PAIRING_RULE}. {comparison_note(comparisons)}"]
     return "\n".join(out)
 
 
 def difference_table(runs: list, groups: dict, methods: list, scale: float, decimals: int, ours: str) -> str:
-    """`ours` minus each other method: the difference of the mean cumulative rewards over seeds and its 95%
-    confidence interval, Welch's (unequal variances, Welch-Satterthwaite degrees of freedom)."""
-    others, rows = [m for m in methods if m != ours], []
-    sums = cumulative_sums(groups, scale)
+    """`ours` minus each other method, with its 95% confidence interval, under the pairing rule (see
+    MIN_COMMON_SEEDS): the mean of the per-seed differences over the seeds both have and the paired t
+    interval, or, with fewer than 2 common seeds, the difference of the means and Welch's interval
+    (Welch-Satterthwaite degrees of freedom). Each cell says which, and on how many seeds."""
+    others, rows, comparisons = [m for m in methods if m != ours], [], []
+    by_seed = cumulative_sums_by_seed(groups, scale)
     for env in ordered_envs(runs):
-        row, mine = [env], sums.get((env, ours), [])
+        row = [env]
         for other in others:
-            theirs = sums.get((env, other), [])
-            if len(mine) < 2 or len(theirs) < 2:
+            c = compare(by_seed.get((env, ours), {}), by_seed.get((env, other), {}))
+            if not c.test:
                 row.append("–")
                 continue
-            low, high = stats.ttest_ind(mine, theirs, equal_var=False).confidence_interval(0.95)
-            row.append(f"{np.mean(mine) - np.mean(theirs):+.{decimals}f} [{low:+.{decimals}f}, {high:+.{decimals}f}] "
-                       f"({len(mine)} vs {len(theirs)})")
+            comparisons.append(c)
+            row.append(f"{c.difference:+.{decimals}f} [{c.low:+.{decimals}f}, {c.high:+.{decimals}f}] ({c.seeds_text()})")
         rows.append(row)
     scale_text = "" if scale == 1 else f", divided by {scale:g}"
-    return "\n".join([f"### {ours} minus the others: difference of mean cumulative rewards{scale_text} [95% "
-                      "confidence interval] (seeds)", "", markdown_table(["env", *(f"{ours} - {m}" for m in others)],
+    return "\n".join([f"### {ours} minus the others: difference of cumulative rewards{scale_text} [95% "
+                      "confidence interval] (test, seeds)", "", markdown_table(["env", *(f"{ours} - {m}" for m in others)],
                                                                          rows), "",
-                      "The interval is Welch's, as the p-values: scipy.stats.ttest_ind(equal_var=False)"
-                      ".confidence_interval(0.95); – where either method has fewer than 2 seeds."])
+                      "Paired where both methods have at least 2 seeds in common: the mean over those seeds of the "
+                      "per-seed difference, and the paired t interval, scipy.stats.ttest_rel(...).confidence_interval"
+                      "(0.95) (\"paired, n seeds of a vs b\" where a method's other seeds are left out). Otherwise the "
+                      "difference of the means over all seeds and Welch's interval, scipy.stats.ttest_ind(equal_var="
+                      "False).confidence_interval(0.95) (\"Welch, a vs b\"); – where either method has fewer than 2 "
+                      f"seeds. The p-values follow the same rule. {comparison_note(comparisons)}"])
 
 
 def per_task_tables(runs: list, groups: dict, all_methods: list, decimals: int) -> str:
@@ -348,18 +416,21 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
     """The paper's "mean normalized reward" (its TRAC vs Mechanic table), which it does not define.
     Ours: each update's episode_return (carried as in the metric) mapped to [0, 1] by the lowest and
     highest episode_return of any update of any run of that env in the table, then averaged over the
-    run's updates; mean ± standard error over seeds, and Welch's p against `ours`."""
+    run's updates; mean ± standard error over seeds, and the p against `ours` (the pairing rule of compare())."""
     out_rows = []
     for env in ordered_envs(runs):
         (low, high), scores = normalized_scores(groups, env, methods)
+        seeds = {m: [run.seed for run in groups.get((env, m), [])] for m in methods}
+        paired = {m: dict(zip(seeds[m], scores[m])) for m in methods}
         out_rows.append([env, f"{low:.1f} to {high:.1f}", *(cell(scores[m], 3) for m in methods),
-                         *(p_text(welch_p(scores.get(ours, []), scores[m])) for m in methods if m != ours)])
+                         *(p_text(compare(paired.get(ours, {}), paired[m]).p) for m in methods if m != ours)])
     header = ["env", "return range", *methods, *(f"p {ours} vs {m}" for m in methods if m != ours)]
     return "\n".join(["### Mean normalized reward: mean ± standard error over seeds (number of seeds)", "",
                       markdown_table(header, out_rows), "",
                       "Each update's mean episode return (an update without a finished episode carrying the last), "
                       "mapped to [0, 1] by the lowest and highest such return of any update of any run of that env "
-                      "in this table, then averaged over the run's updates."])
+                      "in this table, then averaged over the run's updates. p: two-sided, on those per-seed scores: a "
+                      f"{PAIRING_RULE}."])
 
 
 def best_settings(runs: list, name: str) -> dict:

@@ -122,6 +122,17 @@ def welch_p_by_formula(a, b):
     return float(special.betainc(df / 2, 0.5, df / (df + t * t)))
 
 
+def paired_by_formula(a, b):
+    """(mean difference, 95% low, 95% high, two-sided p) of the paired t-test on a - b, by hand: the
+    differences' mean and standard error, Student's t with n - 1 degrees of freedom."""
+    d = np.subtract(a, b, dtype=float)
+    n = len(d)
+    mean, se = d.mean(), math.sqrt(((d - d.mean()) ** 2).sum() / (n - 1) / n)
+    t, df = mean / se, n - 1
+    half_width = stats.t.ppf(0.975, df) * se
+    return mean, mean - half_width, mean + half_width, float(special.betainc(df / 2, 0.5, df / (df + t * t)))
+
+
 def by_hand_mean_se(values):
     n = len(values)
     mean = sum(values) / n
@@ -158,11 +169,16 @@ def test_aggregate_table_numbers(hand_made_runs):
     assert rows["CartPole-v1"][0] == f"{cartpole_gain:+.1%}" == "+207.2%"
     assert rows["Acrobot-v1"][0] == "+33.3%"
     assert rows["**control** (mean over 2 envs)"][0] == f"{(cartpole_gain + acrobot_gain) / 2:+.1%}"
+    # Paired by seed: trac and adam share seeds 1-3 (CartPole) and 1-2 (Acrobot); crelu has seeds 1-2,
+    # so trac's seed 3 is left out of that pair.
     for env, other, column in (("CartPole-v1", "adam", 1), ("CartPole-v1", "crelu", 2), ("Acrobot-v1", "adam", 1)):
-        expected = welch_p_by_formula(sums[env]["trac"], sums[env][other])
+        n = len(sums[env][other])
+        expected = paired_by_formula(sums[env]["trac"][:n], sums[env][other])[3]
         assert float(rows[env][column]) == pytest.approx(expected, rel=5e-3)
+    assert float(rows["CartPole-v1"][2]) == pytest.approx(paired_by_formula([180, 190], [6, 12])[3], rel=5e-3)
     assert rows["Acrobot-v1"][2] == "–"  # no crelu runs there
-    assert "(trac - adam) / |adam|" in out and "equal_var=False" in out
+    assert "(trac - adam) / |adam|" in out and "scipy.stats.ttest_rel" in out
+    assert "Here 3 of the 3 comparisons are paired (1 of them on fewer seeds than a method has: paired, 2 seeds of 3 vs 2)." in out
 
     # Per task: the mean of each run's non-null returns in the task, then mean and SE over seeds.
     header, rows = markdown_rows(out, "### Mean return per task: CartPole-v1")
@@ -300,27 +316,78 @@ def test_normalized_reward_table_by_hand(hand_made_runs):
         mean, se, n = parse_cell(rows["CartPole-v1"][column])
         assert n == 3 and mean == pytest.approx(np.mean(expected[method]), abs=5e-4)
         assert se == pytest.approx(np.std(expected[method], ddof=1) / math.sqrt(3), abs=5e-4)
-    assert float(rows["CartPole-v1"][3]) == pytest.approx(welch_p_by_formula(expected["trac"], expected["adam"]), rel=1e-2)
+    # Paired by seed (both have seeds 1-3), as the cumulative reward's p.
+    assert float(rows["CartPole-v1"][3]) == pytest.approx(paired_by_formula(expected["trac"], expected["adam"])[3], rel=1e-2)
 
 
-def test_difference_table_gives_welchs_confidence_interval_by_hand(hand_made_runs):
+NUMBER = r"([+-][\d.]+)"
+
+
+def test_difference_table_pairs_by_seed_by_hand(hand_made_runs):
     out = tool("aggregate.py", hand_made_runs, "--methods", "adam,trac,crelu", "--difference").stdout
     header, rows = markdown_rows(out, "### trac minus the others")
     assert header == ["trac - adam", "trac - crelu"]
     sums = {m: [s for _, s in runs] for m, runs in CARTPOLE.items()}
-    for column, other in ((0, "adam"), (1, "crelu")):
-        a, b = sums["trac"], sums[other]
-        va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
-        df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))  # Welch-Satterthwaite
-        difference, half_width = np.mean(a) - np.mean(b), stats.t.ppf(0.975, df) * math.sqrt(va + vb)
-        number = r"([+-][\d.]+)"
-        match = re.fullmatch(rf"{number} \[{number}, {number}\] \((\d+) vs (\d+)\)", rows["CartPole-v1"][column])
+    # trac and adam share seeds 1-3; crelu has 1-2 only, so the pair drops trac's seed 3.
+    for column, other, label in ((0, "adam", "paired, 3 seeds"), (1, "crelu", "paired, 2 seeds of 3 vs 2")):
+        b = sums[other]
+        difference, low, high, _ = paired_by_formula(sums["trac"][:len(b)], b)
+        match = re.fullmatch(rf"{NUMBER} \[{NUMBER}, {NUMBER}\] \((.*)\)", rows["CartPole-v1"][column])
         assert match, rows["CartPole-v1"][column]
         assert float(match[1]) == pytest.approx(difference, abs=0.006)
-        assert float(match[2]) == pytest.approx(difference - half_width, abs=0.006)
-        assert float(match[3]) == pytest.approx(difference + half_width, abs=0.006)
-        assert (int(match[4]), int(match[5])) == (len(a), len(b))
+        assert float(match[2]) == pytest.approx(low, abs=0.006)
+        assert float(match[3]) == pytest.approx(high, abs=0.006)
+        assert match[4] == label
+    # trac - crelu on seeds 1-2: 174 and 178, mean 176, standard error 2, t(0.975, 1) = 12.706.
+    assert rows["CartPole-v1"][1] == "+176.00 [+150.59, +201.41] (paired, 2 seeds of 3 vs 2)"
     assert rows["Acrobot-v1"][1] == "–"  # no crelu runs there
+    assert "ttest_rel(...).confidence_interval(0.95)" in out
+
+
+def welch_by_formula(a, b):
+    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))  # Welch-Satterthwaite
+    difference, half_width = np.mean(a) - np.mean(b), stats.t.ppf(0.975, df) * math.sqrt(va + vb)
+    return difference, difference - half_width, difference + half_width, welch_p_by_formula(a, b)
+
+
+def test_pairing_rule_falls_back_to_welch_below_two_common_seeds():
+    mine = {1: 10.0, 2: 14.0, 3: 9.0, 4: 20.0}
+    # At least 2 common seeds: paired on them, the others left out.
+    both = aggregate.compare(mine, {3: 4.0, 4: 11.0, 7: 100.0})
+    assert (both.test, both.n_mine, both.n_theirs, both.n_common) == ("paired", 4, 3, 2)
+    assert both.seeds_text() == "paired, 2 seeds of 4 vs 3"
+    assert (both.difference, both.low, both.high, both.p) == pytest.approx(paired_by_formula([9, 20], [4, 11]), rel=1e-9)
+    # One common seed, or none: Welch on all the seeds of each.
+    for theirs in ({4: 11.0, 5: 3.0, 6: 8.0}, {5: 3.0, 6: 8.0, 7: 1.0}):
+        welch = aggregate.compare(mine, theirs)
+        assert welch.test == "Welch" and welch.seeds_text() == f"Welch, 4 vs 3"
+        expected = welch_by_formula(list(mine.values()), list(theirs.values()))
+        assert (welch.difference, welch.low, welch.high, welch.p) == pytest.approx(expected, rel=1e-9)
+    # Fewer than 2 seeds a side and no pair: nothing.
+    none = aggregate.compare(mine, {9: 1.0})
+    assert none.test is None and math.isnan(none.p)
+
+
+def test_difference_and_p_fall_back_to_welch_where_seeds_differ(tmp_path):
+    # CartPole: adam at seeds 1-3, trac at 3-5 (one common seed): Welch. Acrobot: seeds 1-2 of both: paired.
+    adam, trac = [40.0, 10.0, 25.0], [90.0, 150.0, 120.0]
+    for seed, total in zip((1, 2, 3), adam):
+        write_run(tmp_path, "CartPole-v1", ADAM, seed, [total / 6] * 6)
+    for seed, total in zip((3, 4, 5), trac):
+        write_run(tmp_path, "CartPole-v1", TRAC, seed, [total / 6] * 6)
+    for seed, (a, t) in enumerate(((-600, -300), (-480, -420)), start=1):
+        write_run(tmp_path, "Acrobot-v1", ADAM, seed, [a / 6] * 6)
+        write_run(tmp_path, "Acrobot-v1", TRAC, seed, [t / 6] * 6)
+    out = tool("aggregate.py", tmp_path, "--difference").stdout
+    _, rows = markdown_rows(out, "### trac minus the others")
+    difference, low, high, p = welch_by_formula(trac, adam)
+    assert rows["CartPole-v1"][0] == f"{difference:+.2f} [{low:+.2f}, {high:+.2f}] (Welch, 3 vs 3)"
+    assert rows["Acrobot-v1"][0] == "+180.00 [-1344.74, +1704.74] (paired, 2 seeds)"  # 300 and 60: 180 ± 12.706 x 120
+    assert "Here 1 of the 2 comparisons are paired and 1 Welch's." in out
+    _, rows = markdown_rows(out, "### trac against the others")
+    assert float(rows["CartPole-v1"][1]) == pytest.approx(p, rel=5e-3)
+    assert float(rows["Acrobot-v1"][1]) == pytest.approx(paired_by_formula([-300, -420], [-600, -480])[3], rel=5e-3)
 
 
 def test_best_setting_is_the_highest_mean_per_env(tmp_path):
