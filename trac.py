@@ -39,7 +39,7 @@ Where this departs from the paper's formulas and from the authors' code (the pac
   algorithm).
 - sigma_j starts at 0 (the paper); the authors' code starts it at 1e-8.
 - erfi in float64 (scipy.special.erfi), not the authors' float32 approximation (about 1% off below 1,
-  and it overflows near 9.3).
+  and it overflows near 9.57).
 
 Numerical safety:
 - The tuners run in float64 on the host, whatever the parameters' dtype or device.
