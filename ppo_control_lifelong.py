@@ -138,8 +138,8 @@ NUM_HIDDEN_LAYERS = 3
 CARTPOLE_GRAVITY = 9.8
 
 
-def validate_args(args: Args) -> dict:
-    """Refuse, in one line, flags that cannot make a run; return {the flags behind a size: the bytes it needs}."""
+def validate_args(args: Args) -> None:
+    """Refuse, in one line, flags that cannot make a run."""
     if args.env_id not in ENV_IDS:
         refuse(f"unknown --env-id {args.env_id!r}; choose one of {', '.join(ENV_IDS)}")
     for rule, holds, names in (  # before the checks below, which divide by some of these
@@ -175,6 +175,10 @@ def validate_args(args: Args) -> dict:
         refuse(f"--warmstart-updates {args.warmstart_updates} leaves no update for TRAC (the run has {total_updates})")
     if args.reset_on_shift and args.plasticity_injection:
         refuse("--reset-on-shift and --plasticity-injection are alternatives; pick one")
+
+
+def memory_needs(args: Args) -> dict:
+    """{the flags behind a size: about the bytes it needs}, for a refusal before a run that cannot fit."""
     # A LunarLander env holds ~100 KiB (CartPole, Acrobot 3-4), a rollout row of one env ~100 bytes, kept a few times
     # over by the update, a task's offsets and counters 1 KiB.
     horizon, horizon_flag = (args.num_steps, "--num-steps") if args.num_steps else (args.max_episode_steps, "--max-episode-steps")
@@ -252,7 +256,11 @@ class Agent(nn.Module):
         return [p for p in self.parameters() if p.requires_grad]
 
 
-def make_optimizer(params, args: Args, use_trac: bool):
+def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
+    """The optimizer of the agent's trainable parameters: Adam (AdamW with weight decay), Mechanic or the authors' TRAC around it, or
+    with use_trac our TRAC around it; at the end of a warm start, our TRAC around `warmed_up`, the Adam that warmed up."""
+    if warmed_up is not None:
+        return TRAC(warmed_up, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
     # fused: torch's CPU default made Adam's step dearer than the passes (CartPole: 1.9 ms, foreach 1.4, fused 0.5)
     adam_class = torch.optim.AdamW if args.weight_decay > 0 else torch.optim.Adam
     if args.optimizer == "mechanic":  # with its authors' defaults
@@ -260,12 +268,8 @@ def make_optimizer(params, args: Args, use_trac: bool):
         adam_class = mechanize(adam_class, store_delta=args.mechanic_store_delta)
     if args.optimizer == "trac-official":
         adam_class = official_trac(adam_class, parse_betas(args.trac_betas), args.trac_eps)
-    base = adam_class(params, lr=args.learning_rate, eps=args.adam_eps, weight_decay=args.weight_decay, fused=True)
-    return make_trac(base, args) if use_trac else base
-
-
-def make_trac(base, args: Args) -> TRAC:
-    return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
+    base = adam_class(agent.trainable_parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=args.weight_decay, fused=True)
+    return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps) if use_trac else base
 
 
 def official_trac(adam_class, betas: tuple, eps: float):
@@ -365,7 +369,7 @@ def refuse(message: str) -> None:
 
 def parse_cli():
     """(args, checkpoint): the command line's flags, or with --resume the run's own, refused in one line when they
-    cannot make a run (validate_args: the script's checks, returning the bytes its sizes need)."""
+    cannot make a run (validate_args: the script's checks; memory_needs: the bytes its sizes need)."""
     args, checkpoint = tyro.cli(Args), None
     if args.resume is not None:
         run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
@@ -395,7 +399,8 @@ def parse_cli():
             refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
     if not 0 <= args.seed < 2**32:
         refuse(f"--seed must be in [0, 2**32), got {args.seed}")
-    needs, memory = validate_args(args), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    validate_args(args)
+    needs, memory = memory_needs(args), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
         memory = min(memory, torch.cuda.mem_get_info()[1])
     if sum(needs.values()) > memory:
@@ -563,7 +568,7 @@ if __name__ == "__main__":
                 agent.inject_plasticity(obs_dim, num_actions, args).to(device)
             agent.load_state_dict(checkpoint["agent"])
             trac_active = checkpoint["trac_active"]
-        optimizer = make_optimizer(agent.trainable_parameters(), args, trac_active)
+        optimizer = make_optimizer(agent, args, trac_active)
         l2_init_reference = [p.detach().clone() for p in agent.trainable_parameters()]
         if checkpoint is not None:
             load_optimizer_state(optimizer, checkpoint["optimizer"])
@@ -576,10 +581,13 @@ if __name__ == "__main__":
 
         # rollout storage, (time, env) first; in episode mode rows past an env's episode are stale (`valid` drops them)
         horizon = args.num_steps or args.max_episode_steps
-        obs_buf, next_obs_buf = (np.zeros((horizon, args.num_envs, obs_dim), dtype=np.float32) for _ in range(2))
-        logprobs_buf, rewards_buf, terminated_buf, dones_buf = (
-            np.zeros((horizon, args.num_envs), dtype=np.float32) for _ in range(4))
+        obs_buf = np.zeros((horizon, args.num_envs, obs_dim), dtype=np.float32)
+        next_obs_buf = np.zeros((horizon, args.num_envs, obs_dim), dtype=np.float32)
         actions_buf = np.zeros((horizon, args.num_envs), dtype=np.int64)
+        logprobs_buf = np.zeros((horizon, args.num_envs), dtype=np.float32)
+        rewards_buf = np.zeros((horizon, args.num_envs), dtype=np.float32)
+        terminated_buf = np.zeros((horizon, args.num_envs), dtype=np.float32)
+        dones_buf = np.zeros((horizon, args.num_envs), dtype=np.float32)
         raw_obs_now = np.zeros((args.num_envs, obs_dim), dtype=np.float32)  # before the task's offset
         for update in range(run.next_update, total_updates + 1):
             task = (update - 1) // args.updates_per_task
@@ -587,10 +595,11 @@ if __name__ == "__main__":
             if task_starts and task > 0 and (args.reset_on_shift or args.plasticity_injection):
                 agent = (Agent(obs_dim, num_actions, args) if args.reset_on_shift else
                          agent.inject_plasticity(obs_dim, num_actions, args)).to(device)
-                optimizer = make_optimizer(agent.trainable_parameters(), args, trac_active)
+                optimizer = make_optimizer(agent, args, trac_active)
                 l2_init_reference = [p.detach().clone() for p in agent.trainable_parameters()]
             if args.optimizer == "trac" and not trac_active and update > args.warmstart_updates:
-                optimizer, trac_active = make_trac(optimizer, args), True  # the Adam that warmed up, from its weights
+                optimizer = make_optimizer(agent, args, True, warmed_up=optimizer)  # from the weights reached
+                trac_active = True
             if args.shift == "gravity":  # set every update, since a resumed run may start mid-task
                 for env in envs:
                     env.unwrapped.gravity = float(gravities[task])
@@ -627,8 +636,11 @@ if __name__ == "__main__":
             num_rows = step + 1
 
             # bootstrap value: advantages and value targets, all values in one pass after the rollout
-            obs, next_obs, actions, logprobs, rewards, terminated, dones = (torch.from_numpy(buf[:num_rows]).to(device)
-                for buf in (obs_buf, next_obs_buf, actions_buf, logprobs_buf, rewards_buf, terminated_buf, dones_buf))
+            def rows(buf):  # the rollout's rows of a buffer, on the device
+                return torch.from_numpy(buf[:num_rows]).to(device)
+
+            obs, next_obs, actions, logprobs = rows(obs_buf), rows(next_obs_buf), rows(actions_buf), rows(logprobs_buf)
+            rewards, terminated, dones = rows(rewards_buf), rows(terminated_buf), rows(dones_buf)
             with torch.no_grad():
                 values, next_values = agent.value(obs).squeeze(-1), agent.value(next_obs).squeeze(-1)
                 rewards = rewards * args.reward_scale
@@ -636,16 +648,15 @@ if __name__ == "__main__":
                 returns = (discounted_reward_to_go(rewards, next_values, terminated, dones, args.gamma)
                            if args.value_target == "reward-to-go" else advantages + values)
             valid = torch.from_numpy(np.arange(num_rows)[:, None] < lengths[None, :]).to(device)
-            b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values = (
-                tensor[valid] for tensor in (obs, actions, logprobs, advantages, returns, values))
+            b_obs, b_actions, b_logprobs = obs[valid], actions[valid], logprobs[valid]
+            b_advantages, b_returns, b_values = advantages[valid], returns[valid], values[valid]
             batch_size = len(b_obs)
             if args.norm_adv:  # with 1e-5, as the reference code
                 b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std(correction=0) + 1e-5)
 
-            # optimize the policy and value networks
+            # optimize the policy and value networks; `logged` names what metrics.jsonl and W&B get (update means)
             trainable, clips_before = agent.trainable_parameters(), scale_and_clips(optimizer)[1]
-            loss_sums = torch.zeros(5, device=device)
-            num_minibatches = 0
+            logged_sums, num_minibatches = 0, 0
             for epoch in range(args.update_epochs):
                 permutation = torch.randperm(batch_size, device=device)
                 for start in range(0, batch_size, args.minibatch_size):
@@ -680,15 +691,16 @@ if __name__ == "__main__":
                     if args.max_grad_norm > 0:
                         nn.utils.clip_grad_norm_(trainable, args.max_grad_norm)
                     optimizer.step()
-                    loss_sums += torch.stack([pg_loss, v_loss, entropy_loss, approx_kl, clipfrac]).detach()
+                    logged = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss,
+                              "approx_kl": approx_kl, "clipfrac": clipfrac}  # add an entry here to log another
+                    logged_sums = logged_sums + torch.stack(list(logged.values())).detach()  # no host sync
                     num_minibatches += 1
-            policy_loss, value_loss, entropy_mean, approx_kl_mean, clipfrac_mean = (loss_sums / num_minibatches).tolist()
+            logged_means = dict(zip(logged, (logged_sums / num_minibatches).tolist()))  # one host sync
             if not all(param.isfinite().all() for param in agent.parameters()):  # before a checkpoint keeps them
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
             # log: one metrics.jsonl row (add a field here to log it)
-            fields = {"batch_size": batch_size, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
-                      "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean, "learning_rate": optimizer.param_groups[0]["lr"],
+            fields = {"batch_size": batch_size, **logged_means, "learning_rate": optimizer.param_groups[0]["lr"],
                       "nonfinite_steps": optimizer.nonfinite_steps if isinstance(optimizer, TRAC) else None}
             scale, clips = scale_and_clips(optimizer)  # TRAC's S, Mechanic's sum of s; None for plain Adam
             fields["scale_clips"] = None if clips is None else clips - (clips_before or 0)

@@ -140,8 +140,8 @@ def parse_betas(text: str) -> tuple:
         return ()
 
 
-def validate_args(args: Args) -> dict:
-    """Refuse, in one line, flags that cannot make a run; return {the flags behind a size: the bytes it needs}."""
+def validate_args(args: Args) -> None:
+    """Refuse, in one line, flags that cannot make a run."""
     if args.env_id not in PROCGEN_GAMES:
         refuse(f"unknown Procgen game {args.env_id!r}; choose one of {', '.join(PROCGEN_GAMES)}")
     for rule, holds, names in (  # before the checks below, which divide by some of these
@@ -172,6 +172,11 @@ def validate_args(args: Args) -> dict:
             refuse(f"--{name.replace('_', '-')} needs --optimizer trac, got {args.optimizer}")
     if args.warmstart_steps >= args.num_tasks * (args.steps_per_task // batch_size) * batch_size:
         refuse(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
+
+
+def memory_needs(args: Args) -> dict:
+    """{the flags behind a size: about the bytes it needs}, for a refusal before a run that cannot fit."""
+    batch_size = args.num_envs * args.num_steps
     # A game holds about 0.4 MiB, the rollout uint8 frames, a minibatch's passes about 100 floats per input pixel.
     frame = math.prod(FRAME_SHAPE)
     return {f"--num-envs {args.num_envs}": args.num_envs * 2**20,
@@ -284,6 +289,17 @@ class Agent(nn.Module):
         return action, log_prob, entropy, self.critic(hidden).squeeze(1)
 
 
+
+def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
+    """Adam, or TRAC from the weights as they are around a fresh Adam (the official code); at the end of a warm start
+    with --no-warmstart-fresh-adam, TRAC around `warmed_up`, the Adam that warmed up."""
+    if use_trac and warmed_up is not None and not args.warmstart_fresh_adam:
+        base = warmed_up
+    else:
+        eps = args.trac_adam_eps if use_trac else args.adam_eps
+        base = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=eps)
+    return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps) if use_trac else base
+
 # ==================================================================================================
 # Run bookkeeping: run dir, metrics, checkpoint, resume, signals, summary, W&B. Byte-identical in the
 # three lifelong scripts (tests/test_bookkeeping.py checks it): a fork edits the algorithm, not this.
@@ -303,7 +319,7 @@ def refuse(message: str) -> None:
 
 def parse_cli():
     """(args, checkpoint): the command line's flags, or with --resume the run's own, refused in one line when they
-    cannot make a run (validate_args: the script's checks, returning the bytes its sizes need)."""
+    cannot make a run (validate_args: the script's checks; memory_needs: the bytes its sizes need)."""
     args, checkpoint = tyro.cli(Args), None
     if args.resume is not None:
         run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
@@ -333,7 +349,8 @@ def parse_cli():
             refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
     if not 0 <= args.seed < 2**32:
         refuse(f"--seed must be in [0, 2**32), got {args.seed}")
-    needs, memory = validate_args(args), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    validate_args(args)
+    needs, memory = memory_needs(args), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
         memory = min(memory, torch.cuda.mem_get_info()[1])
     if sum(needs.values()) > memory:
@@ -489,17 +506,10 @@ if __name__ == "__main__":
                    "steps_per_task": args.steps_per_task}
     with Run(args, checkpoint, run_name, description, total_updates) as run:
         agent = Agent(FRAME_SHAPE, NUM_ACTIONS).to(device)
-        adam = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
-
-        def make_trac():  # TRAC from the weights as they are, around a fresh Adam or the warm-started one
-            fresh = args.warmstart_steps == 0 or args.warmstart_fresh_adam
-            base = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.trac_adam_eps) if fresh else adam
-            return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
-
         trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         if checkpoint is not None:
             agent.load_state_dict(checkpoint["agent"])
-        optimizer = make_trac() if trac_active else adam
+        optimizer = make_optimizer(agent, args, trac_active)
         if checkpoint is not None:
             optimizer.load_state_dict(checkpoint["optimizer"])
             run.restore_rng(checkpoint)
@@ -507,8 +517,11 @@ if __name__ == "__main__":
         # Rollout storage, allocated once; frames stay uint8 until the network converts them.
         obs_buf = torch.zeros((args.num_steps, args.num_envs) + FRAME_SHAPE, dtype=torch.uint8, device=device)
         actions_buf = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
-        logprobs_buf, rewards_buf, dones_buf, values_buf, advantages_buf = (
-            torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(5))
+        logprobs_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        rewards_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        dones_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        values_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        advantages_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
 
         def checkpoint_state():
             return {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "trac_active": trac_active,
@@ -535,7 +548,8 @@ if __name__ == "__main__":
             elif args.normalizer_reset_every_rollout and normalizer is not None:  # gym3 leaves the games running
                 normalizer.returns[:] = 0.0
             if not trac_active and args.optimizer == "trac" and update > warmstart_updates:
-                optimizer, trac_active = make_trac(), True  # the warm-started weights become TRAC's reference point
+                optimizer = make_optimizer(agent, args, True, warmed_up=optimizer)  # the weights reached: TRAC's reference
+                trac_active = True
 
             # rollout
             finished_returns, raw_reward_sum, env_time, rollout_start = [], 0.0, 0.0, time.perf_counter()
@@ -572,14 +586,14 @@ if __name__ == "__main__":
                     advantages_buf[t] = last_gae
                 returns = advantages_buf + values_buf
             b_obs = obs_buf.reshape((-1,) + FRAME_SHAPE)
-            b_actions, b_logprobs, b_advantages, b_returns, b_values = (
-                buf.reshape(-1) for buf in (actions_buf, logprobs_buf, advantages_buf, returns, values_buf))
+            b_actions, b_logprobs, b_values = actions_buf.reshape(-1), logprobs_buf.reshape(-1), values_buf.reshape(-1)
+            b_advantages, b_returns = advantages_buf.reshape(-1), returns.reshape(-1)
             if args.norm_adv:  # once over the whole batch, as the official code
                 b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
 
             # optimize
             update_start, clips_before = time.perf_counter(), optimizer.clipped_steps if trac_active else None
-            loss_sums = torch.zeros(5, device=device)  # read once per update: minibatches never wait on the host
+            logged_sums = 0  # of `logged`, what metrics.jsonl and W&B get (update means); read once per update
             for epoch in range(args.update_epochs):
                 permutation = torch.randperm(batch_size, device=device)
                 for start in range(0, batch_size, minibatch_size):
@@ -608,16 +622,18 @@ if __name__ == "__main__":
                     if args.max_grad_norm > 0:
                         nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                     optimizer.step()
-                    loss_sums += torch.stack([pg_loss, v_loss, entropy_loss, approx_kl, clipfrac]).detach()
-            policy_loss, value_loss, entropy_mean, approx_kl_mean, clipfrac_mean = (
-                loss_sums / (args.update_epochs * args.num_minibatches)).tolist()  # waits for the update
+                    logged = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss,
+                              "approx_kl": approx_kl, "clipfrac": clipfrac}  # add an entry here to log another
+                    logged_sums = logged_sums + torch.stack(list(logged.values())).detach()  # no host sync
+            num_minibatches = args.update_epochs * args.num_minibatches
+            logged_means = dict(zip(logged, (logged_sums / num_minibatches).tolist()))  # waits for the update
             update_time = time.perf_counter() - update_start
             if not all(param.isfinite().all() for param in agent.parameters()):  # before a checkpoint keeps them
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
             # log: one metrics.jsonl row (add a field here to log it)
-            fields = {"level": level, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
-                      "approx_kl": approx_kl_mean, "clipfrac": clipfrac_mean, "learning_rate": optimizer.param_groups[0]["lr"],
+            fields = {"level": level, **logged_means,
+                      "learning_rate": optimizer.param_groups[0]["lr"],
                       "raw_reward_mean": raw_reward_sum / batch_size, "learned_reward_mean": float(rewards_buf.mean()),
                       "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
                       "scale_clips": optimizer.clipped_steps - clips_before if trac_active else None, "env_time_s": env_time,

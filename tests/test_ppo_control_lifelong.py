@@ -418,13 +418,16 @@ def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resum
 
 def test_trac_betas_and_eps_reach_trac_in_every_construction(tmp_path):
     args = script.Args(trac_betas="0.9,0.99,0.999", trac_eps=1e-4)
-    params = [torch.nn.Parameter(torch.zeros(3))]
-    built = script.make_optimizer(params, args, use_trac=True)
-    warm_started = script.make_trac(torch.optim.Adam(params), args)
+    agent = script.Agent(4, 2, args)
+    built = script.make_optimizer(agent, args, use_trac=True)
+    warmed_up = torch.optim.Adam(agent.parameters())
+    warm_started = script.make_optimizer(agent, args, use_trac=True, warmed_up=warmed_up)
+    assert warm_started.base is warmed_up
     for optimizer in (built, warm_started):
         assert optimizer.betas == (0.9, 0.99, 0.999) and optimizer.eps == 1e-4
-    official = script.make_optimizer(params, script.Args(optimizer="trac-official", trac_betas="0.9,0.99"), False)
-    params[0].grad = torch.ones(3)
+    official = script.make_optimizer(agent, script.Args(optimizer="trac-official", trac_betas="0.9,0.99"), False)
+    for p in agent.parameters():
+        p.grad = torch.ones_like(p)
     official.step()
     assert official.state["_trac"]["betas"].tolist() == pytest.approx([0.9, 0.99])
     flags = ["--env-id", "CartPole-v1", "--num-tasks", "2", "--updates-per-task", "2"] + TINY
