@@ -105,32 +105,35 @@ def parameter_type(arg: str):
 
 
 def value_label(value) -> str:
-    """A method parameter's value in a run's name: 0.001, 1e-08, 0.9+0.99+0.999."""
+    """A method parameter's value in a run's name: 0.001, 1e-08, and a list as 0.9+0.99+0.999."""
     return value.replace(",", "+") if isinstance(value, str) else f"{value:g}"
 
 
 def parse_flags(flags: list) -> dict:
     """Script flags as {arg name: value as written}: `--l2-init-coef 5` -> l2_init_coef: "5",
-    `--layer-norm` -> layer_norm: True, `--no-layer-norm` -> layer_norm: False."""
+    `--layer-norm` -> layer_norm: True, `--no-layer-norm` -> layer_norm: False, and a flag of several
+    values (tyro's tuple and list fields) `--betas 0.9 0.99` -> betas: ["0.9", "0.99"]."""
     values, i = {}, 0
     while i < len(flags):
         if not flags[i].startswith("--"):
             raise ValueError(f"expected a --flag, got {flags[i]!r}")
         name, has_value, value = flags[i][2:].partition("=")
-        if not has_value:
-            if i + 1 < len(flags) and not flags[i + 1].startswith("--"):
-                value, i = flags[i + 1], i + 1
-            elif name.startswith("no-"):
-                name, value = name[3:], False
-            else:
-                value = True
+        following = []
+        while not has_value and i + 1 + len(following) < len(flags) and not flags[i + 1 + len(following)].startswith("--"):
+            following.append(flags[i + 1 + len(following)])
+        if following:
+            value = following[0] if len(following) == 1 else following
+        elif not has_value:
+            name, value = (name[3:], False) if name.startswith("no-") else (name, True)
         values[name.replace("-", "_")] = value
-        i += 1
+        i += 1 + len(following)
     return values
 
 
 def normalized(value):
-    # Saved args are typed (5.0, True), flags are text ("5", "true"); compare them as values.
+    # Saved args are typed (5.0, True, [0.9, 0.99]), flags are text ("5", "true", ["0.9", "0.99"]); compare them as values.
+    if isinstance(value, (list, tuple)):
+        return tuple(map(normalized, value))
     if isinstance(value, bool) or value is None:
         return value
     if isinstance(value, str) and value.lower() in ("true", "false"):
@@ -180,8 +183,8 @@ def method_of(run_args: dict, script: str, custom: dict = None) -> str:
             if filled and value(filled[0]) != METHOD_PARAMETERS[filled[0]]:
                 return f"{name}-{value_label(value(filled[0]))}"
             return name
-    off_default = [f"{arg}={run_args[arg]}" for arg, default in defaults.items()
-                   if value(arg) != normalized(default)]
+    off_default = [f"{arg}={'+'.join(map(str, run_args[arg])) if isinstance(run_args[arg], list) else run_args[arg]}"
+                   for arg, default in defaults.items() if value(arg) != normalized(default)]
     return "+".join([str(run_args.get("optimizer")), *off_default])
 
 

@@ -841,3 +841,18 @@ def test_wandb_sweep_config_and_entry_point(tmp_path):
     assert printed.startswith("resume CartPole-v1/adam/seed1: ")
     assert shlex.split(printed.split(": ", 1)[1])[2:] == ["--resume", str(out / "CartPole-v1" / "adam" / "seed1"),
                                                           "--no-cuda"]
+
+
+def test_flags_of_several_values_and_runs_whose_args_hold_a_list_are_named(monkeypatch):
+    # tyro's tuple and list fields take several tokens: --betas 0.9 0.99
+    assert sweep.parse_flags(["--betas", "0.9", "0.99", "--layer-norm", "--lr=3", "--no-cuda"]) == {
+        "betas": ["0.9", "0.99"], "layer_norm": True, "lr": "3", "cuda": False}
+    names, custom = sweep.parse_method_specs(["short=--optimizer trac --betas 0.9 0.99"])
+    assert names == ["short"] and custom["short"] == "--optimizer trac --betas 0.9 0.99"
+    saved = {"optimizer": "trac", "learning_rate": 0.01, "betas": [0.9, 0.99]}  # as summary.json holds it
+    assert sweep.method_of(saved, CONTROL, custom) == "short"
+    assert sweep.method_of({**saved, "betas": [0.9, 0.999]}, CONTROL, custom) == "trac"  # not the custom method
+    # a method arg that holds a list is named by its values, joined with +
+    monkeypatch.setitem(sweep.METHOD_ARG_DEFAULTS, "betas", [0.9, 0.99])
+    assert sweep.method_of({**saved, "betas": [0.5, 0.6]}, CONTROL) == "trac+betas=0.5+0.6"
+    assert sweep.method_of(saved, CONTROL) == "trac"
