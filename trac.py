@@ -122,8 +122,8 @@ class TRAC(torch.optim.Optimizer):
         if not betas or not all(0.0 <= b < 1.0 for b in betas):
             raise ValueError(f"betas must be a non-empty sequence in [0, 1), got {betas} (a beta of 1 lets a tuner's "
                              "state grow without bound)")
-        if not eps > 0.0:
-            raise ValueError(f"eps must be positive, got {eps}")
+        if not 0.0 < eps < math.inf:  # an infinite eps makes every tuner output inf, and the weights NaN
+            raise ValueError(f"eps must be positive and finite, got {eps}")
         self.betas = tuple(float(b) for b in betas)
         self._betas_squared = tuple(b * b for b in self.betas)
         self.eps = float(eps)
@@ -160,11 +160,16 @@ class TRAC(torch.optim.Optimizer):
         self._sigma = [0.0] * len(self.betas)
         self._scale = 0.0
         self._blocks = []
-        self._register([p for group in self.param_groups for p in group["params"]])
+        params = [p for group in self.param_groups for p in group["params"]]
+        if len({id(p) for p in params}) < len(params):  # torch only warns; TRAC would lay the weights out twice
+            raise ValueError("a parameter is given twice to the base optimizer: pass each parameter once")
+        self._register(params)
 
     def _register(self, params):
         by_kind = {}
         for p in params:
+            if p.is_complex():  # the tuners' h = <g, theta_base - theta_ref> is a real inner product
+                raise TypeError(f"TRAC needs real parameters, got one of {p.dtype}: view it with torch.view_as_real")
             by_kind.setdefault((p.device, p.dtype), []).append(p)
         self._blocks += [_Block(block_params) for block_params in by_kind.values()]
 
@@ -379,6 +384,9 @@ class _Block:
             raise RuntimeError("the weights were changed in place since TRAC's last step (model.load_state_dict, "
                                "an in-place edit), and TRAC would undo that: call reset_reference() to make them "
                                "TRAC's new reference point, or load TRAC's own state with load_state_dict")
+        if any(p.grad is not None and p.grad.layout != torch.strided for p in self.params):
+            raise RuntimeError("TRAC needs dense gradients, got a sparse one (nn.Embedding(sparse=True), say): use "
+                               "dense gradients, or torch.optim.SparseAdam without TRAC")
         return [p.grad for p in self.params]
 
     def point_parameters_at_base_iterate(self, translation_invariant):

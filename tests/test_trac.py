@@ -616,3 +616,32 @@ def test_a_state_of_another_base_is_refused_before_anything_changes():
     resumed = TRAC(torch.optim.Adam(make_model().parameters(), lr=1e-2))
     resumed.load_state_dict(state)  # such an older state still loads into its own kind
     assert_same_state(resumed.state_dict(), saved.state_dict())
+
+
+def test_an_infinite_eps_is_refused():
+    with pytest.raises(ValueError, match="eps must be positive and finite"):
+        TRAC(torch.optim.Adam(make_model().parameters()), eps=math.inf)
+
+
+def test_complex_parameters_are_refused_at_construction():
+    weight = torch.nn.Parameter(torch.zeros(3, dtype=torch.complex64))
+    with pytest.raises(TypeError, match="TRAC needs real parameters, got one of torch.complex64"):
+        TRAC(torch.optim.Adam([weight]))
+
+
+def test_a_parameter_given_twice_is_refused_at_construction():
+    weight = torch.nn.Parameter(torch.zeros(3))
+    with pytest.warns(UserWarning, match="duplicate"):  # torch itself only warns
+        base = torch.optim.Adam([weight, weight])
+    with pytest.raises(ValueError, match="a parameter is given twice"):
+        TRAC(base)
+
+
+def test_a_sparse_gradient_is_refused_at_the_first_step_changing_nothing():
+    embedding = torch.nn.Embedding(10, 4, sparse=True)
+    optimizer = TRAC(torch.optim.SGD(embedding.parameters(), lr=0.1))
+    before = embedding.weight.detach().clone()
+    embedding(torch.tensor([1, 2])).sum().backward()
+    with pytest.raises(RuntimeError, match="TRAC needs dense gradients, got a sparse one"):
+        optimizer.step()
+    assert torch.equal(embedding.weight.detach(), before) and optimizer.scale == 0.0
