@@ -9,6 +9,7 @@ import copy
 import dataclasses
 import fcntl
 import importlib.metadata
+import io
 import json
 import math
 import os
@@ -19,6 +20,9 @@ import sys
 import tempfile
 import time
 from typing import Literal, Optional
+
+# Ctrl-C before the run's own handlers are in place (importing, parsing, starting W&B): one line and exit code 130
+signal.signal(signal.SIGINT, lambda signum, frame: sys.exit(print("\ninterrupted while starting", file=sys.stderr) or 130))
 
 import gymnasium as gym
 import numpy as np
@@ -155,6 +159,11 @@ def validate_args(args: Args) -> dict:
         refuse(f"--shift gravity needs --env-id CartPole-v1, got {args.env_id}")
     if args.warmstart_updates > 0 and args.optimizer != "trac":
         refuse("--warmstart-updates needs --optimizer trac (it is Adam first, then TRAC)")
+    if args.mechanic_store_delta and args.optimizer != "mechanic":  # flags that would do nothing
+        refuse(f"--mechanic-store-delta needs --optimizer mechanic (got {args.optimizer})")
+    for name, default in (("shift_scale", 2.0), ("shift_distribution", "normal")):
+        if getattr(args, name) != default and args.shift != "observation":
+            refuse(f"--{name.replace('_', '-')} needs --shift observation (got --shift {args.shift})")
     total_updates = args.num_tasks * args.updates_per_task
     if args.warmstart_updates >= total_updates:
         refuse(f"--warmstart-updates {args.warmstart_updates} leaves no update for TRAC (the run has {total_updates})")
@@ -300,6 +309,8 @@ def parse_cli():
     args, checkpoint = tyro.cli(Args), None
     if args.resume is not None:
         run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
+        if args.run_dir is not None and os.path.realpath(args.run_dir) != os.path.realpath(run_dir):
+            refuse(f"--run-dir {args.run_dir} cannot be given beside --resume {run_dir}: a run continues in its own dir")
         if os.path.exists(path):
             try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
                 checkpoint = torch.load(path, map_location="cpu", weights_only=True)
@@ -308,10 +319,11 @@ def parse_cli():
                 checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
             if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
                 refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
-        try:  # killed before its first checkpoint, a run starts over with its summary's flags
-            saved = checkpoint["args"] if checkpoint else json.load(open(os.path.join(run_dir, "summary.json")))["args"]
+        try:  # without a checkpoint (killed before the first, or kept without), a run is in its summary's flags
+            summary = json.load(open(os.path.join(run_dir, "summary.json")))
+            saved, completed = checkpoint["args"] if checkpoint else summary["args"], summary.get("completed") is True
             default = Args(**{**saved, "resume": run_dir, "run_dir": run_dir})  # TypeError: another script's flags
-        except (OSError, ValueError, KeyError, TypeError):
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
             refuse(f"--resume {run_dir}: no run of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
         args = tyro.cli(Args, default=default)  # the command line's flags over the run's
         for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
@@ -321,6 +333,8 @@ def parse_cli():
         if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
             refuse(f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
                    "were lost; start it over in a new --run-dir")
+        if completed:  # never started over, nor touched: one line, exit code 0
+            sys.exit(print(f"{run_dir} holds a completed run ({summary.get('updates')} updates): nothing to resume"))
     for name, value in dataclasses.asdict(args).items():
         if isinstance(value, float) and not math.isfinite(value):
             refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
@@ -346,9 +360,8 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             "last_return": 0.0, "last_scale": None, "task_return_sum": [0.0] * description["num_tasks"],
             "task_return_count": [0] * description["num_tasks"], "wall_time_s": 0.0}
         self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
-        git = shutil.which("git") and subprocess.run(  # which code made the run: "<commit>" or "<commit>-dirty"
-            ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40",
-             "--exclude=*"], capture_output=True, text=True).stdout.strip()
+        git = shutil.which("git") and subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe",
+            "--always", "--dirty", "--abbrev=40", "--exclude=*"], capture_output=True, text=True).stdout.strip()  # which code
         installed = {dist.metadata["Name"].lower(): dist.version for dist in importlib.metadata.distributions()}
         self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": not git.endswith("-dirty") if git else None,
                      "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
@@ -367,8 +380,8 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
                                         name=os.path.basename(os.path.normpath(self.dir)), config=dataclasses.asdict(args),
                                         resume="allow", id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
                 self.wandb_run_id = self.wandb.id
-            self.metrics = open(self.path["metrics.jsonl"], "a")
-            self.metrics.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
+            with open(self.path["metrics.jsonl"], "ab") as f:
+                f.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
             self.save(checkpoint=False, completed=False)
         except OSError as error:  # a run dir in use, a read-only or full disk, a path through a file
             refuse(f"{args.run_dir} is in use by another process" if isinstance(error, BlockingIOError) else
@@ -379,8 +392,8 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         self.next_update, self.exit_code, self.stop_requested = self.stats["updates"] + 1, 0, 0
         print(f"{SCRIPT}: updates {self.next_update}-{total_updates}, outputs in {self.dir}", flush=True)
         self.started, self.wall_time_before, self.clock, self.last_print = time.time(), self.stats["wall_time_s"], None, 0
-        signal.signal(signal.SIGINT, self.request_stop)
-        signal.signal(signal.SIGTERM, self.request_stop)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self.request_stop)
 
     def request_stop(self, signum, frame):
         if self.stop_requested:  # a second signal stops at once
@@ -394,7 +407,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
 
     def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
         """A metrics row (episode_return: the mean over the episodes that ended in the rollout); a checkpoint when due."""
-        stats, now, self.state = self.stats, time.time(), state
+        stats, now, self.state = json.loads(json.dumps(self.stats)), time.time(), state  # self.stats once the row is written
         stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
         if episode_returns:  # else the last return counts again in cumulative_reward (the paper's metric)
             stats["last_return"] = sum(episode_returns) / len(episode_returns)
@@ -407,7 +420,8 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task,
                "episode_return": stats["last_return"] if episode_returns else None, "episodes": len(episode_returns),
                "scale": scale, "sps": sps, **fields}
-        print(json.dumps(row), file=self.metrics, flush=True)
+        self.write("metrics.jsonl", (json.dumps(json.loads(json.dumps(row), parse_constant=lambda _: None)) + "\n").encode())
+        self.stats = stats  # so the summary counts the rows written, and they parse as strict JSON (null for NaN, inf)
         if self.wandb is not None:
             self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
         if now - self.last_print >= 10 or stats["updates"] == self.total_updates:
@@ -420,31 +434,44 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             self.save(checkpoint=True, completed=False)
 
     def save(self, checkpoint: bool, completed: bool) -> None:
-        """summary.json, after a checkpoint if asked; each written to a .tmp file, then renamed over the last one."""
-        stats = self.stats
+        """summary.json (strict JSON), then a checkpoint if asked: a checkpoint that does not fit leaves the last one."""
+        stats, buffer = self.stats, io.BytesIO()
+        task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
+        self.write("summary.json", json.dumps(json.loads(json.dumps({
+            "script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed,
+            "updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed,
+            "cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means,
+            "final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"], "sps": int(stats["global_step"] /
+            max(stats["wall_time_s"], 1e-9)), "code": self.code, "args": dataclasses.asdict(self.args)}),
+            parse_constant=lambda _: None), indent=2).encode())
         if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
             torch.save({**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"],
                         "stats": stats, "args": dataclasses.asdict(self.args), "wandb_run_id": self.wandb_run_id,
-                        "metrics_bytes": self.metrics.tell(), "rng": {"torch": torch.get_rng_state(), "cuda": cuda}},
-                       self.path["checkpoint.pt"] + ".tmp")
-            os.replace(self.path["checkpoint.pt"] + ".tmp", self.path["checkpoint.pt"])
+                        "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"]),
+                        "rng": {"torch": torch.get_rng_state(), "cuda": cuda}}, buffer)
+            self.write("checkpoint.pt", buffer.getvalue())
             self.checkpointed = stats["updates"]
-        task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
-        with open(self.path["summary.json"] + ".tmp", "w") as f:
-            json.dump({"script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed,
-                       "updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed,
-                       "cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means,
-                       "final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"],
-                       "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)), "code": self.code,
-                       "args": dataclasses.asdict(self.args)}, f, indent=2)
-        os.replace(self.path["summary.json"] + ".tmp", self.path["summary.json"])
+
+    def write(self, name: str, data: bytes) -> None:
+        """A run file written whole (metrics.jsonl: appended to; the others: via a .tmp), or left as it was and an OSError."""
+        path, size = (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        try:
+            with open(path, "ab" if size else "wb") as f:  # "wb": a .tmp file, or an empty metrics.jsonl
+                f.write(data)
+            os.replace(path, self.path[name])
+        except BaseException as error:  # a full disk, a file made read-only, a second Ctrl-C
+            with contextlib.suppress(OSError):
+                os.truncate(path, size) if path == self.path[name] else os.remove(path)
+            raise OSError(error.errno, error.strerror, self.path[name]) if isinstance(error, OSError) else error
 
     def __exit__(self, error_type, error, traceback):
         """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
         completed = error_type is None and self.stats["updates"] == self.total_updates
-        self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed), completed)
-        self.metrics.close()
+        try:
+            self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed), completed)
+        except OSError as save_error:  # the summary is written first: it fits a disk that the checkpoint fills
+            completed, error_type, error = False, error_type or OSError, error or save_error
         if self.wandb is not None:
             self.wandb.finish(exit_code=0 if error_type is None else 1)
         if completed:

@@ -7,9 +7,11 @@ environment starts; resumes take the run's own flags; no run dir is ever shared 
 The refusal cases of one script run in parallel (most of their time is importing torch).
 """
 
+import json
 import math
 import os
 import re
+import resource
 import shutil
 import signal
 import subprocess
@@ -88,7 +90,7 @@ def test_the_bookkeeping_block_is_byte_identical_in_the_three_scripts():
         assert source.count(BLOCK_START) == 1 and source.count(BLOCK_END) == 1, script
         blocks.append(source[source.index(BLOCK_START):source.index(BLOCK_END)])
     assert blocks[0] == blocks[1] == blocks[2]
-    assert 150 < len(blocks[0].splitlines()) <= 185  # the whole block, not a stub; and short
+    assert 150 < len(blocks[0].splitlines()) <= 201  # the whole block, not a stub; and short
 
 
 def test_the_shared_args_have_one_order_and_one_docstring():
@@ -171,7 +173,18 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
         "empty dir": (["--resume", str(dirs["empty"])], "no run of"),
         "schedule change on resume": (["--resume", str(own), "--num-tasks", "5"], "--num-tasks cannot change"),
         "algorithm change on resume": (["--resume", str(own), "--learning-rate", "0.5"], "--learning-rate cannot change"),
+        "another run dir beside resume": (["--resume", str(own), "--run-dir", str(fresh)],
+                                          f"--run-dir {fresh} cannot be given beside --resume {own}"),
+        "a store-delta flag without mechanic": (tiny + ["--optimizer", "trac", "--mechanic-store-delta", "--run-dir",
+                                                        str(fresh)], "--mechanic-store-delta needs --optimizer mechanic"),
+        "a shift scale without a shift": (tiny + ["--shift", "none", "--shift-scale", "1", "--run-dir", str(fresh)],
+                                          "--shift-scale needs --shift observation"),
+        "a shift distribution with gravity": (tiny + ["--shift", "gravity", "--shift-distribution", "uniform",
+                                                      "--run-dir", str(fresh)], "--shift-distribution needs --shift"),
     }
+    if script != SCRIPTS[0]:  # the vision scripts normalize advantages over the batch: one step gives NaN
+        cases["a batch of one"] = (tiny + ["--num-envs", "1", "--num-steps", "1", "--num-minibatches", "1",
+                                           "--run-dir", str(fresh)], "batch 1 (--num-envs 1 x --num-steps 1) is too small")
     if script != SCRIPTS[0]:  # the rest is the shared block's code: the first script shows it
         cases = {name: case for name, case in cases.items() if name in SCRIPT_SPECIFIC_REFUSALS}
     began = time.time()
@@ -191,15 +204,13 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
 def test_resume_keeps_the_runs_flags_and_allows_the_safe_ones(script, completed_runs, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(completed_runs[script], run_dir)
-    rows = read_metrics(run_dir)
+    files = {path.name: path.read_bytes() for path in run_dir.iterdir()}
     # The run's own values may be restated; --checkpoint-every and --cuda may change. It is complete:
-    # nothing is recomputed.
-    _, stderr = run_ok(script, "--resume", str(run_dir), "--num-tasks", "2", "--checkpoint-every", "1", "--no-cuda")
-    assert f"resuming {run_dir} after update {UPDATES}" in stderr
-    assert read_metrics(run_dir) == rows
-    summary = read_summary(run_dir)
-    assert summary["completed"] is True and summary["args"]["checkpoint_every"] == 1
-    assert summary["args"]["num_tasks"] == 2 and summary["args"]["resume"] == str(run_dir)
+    # one line says so, nothing is recomputed or rewritten (it used to print "updates 7-6" and rewrite
+    # its summary).
+    stdout, stderr = run_ok(script, "--resume", str(run_dir), "--num-tasks", "2", "--checkpoint-every", "1", "--no-cuda")
+    assert stdout == f"{run_dir} holds a completed run ({UPDATES} updates): nothing to resume\n" and stderr == ""
+    assert {path.name: path.read_bytes() for path in run_dir.iterdir()} == files
 
 
 def test_a_run_killed_before_its_first_checkpoint_resumes_by_starting_over(completed_runs, tmp_path):
@@ -358,3 +369,92 @@ def test_a_diverged_policy_stops_in_one_line_and_resumes_from_the_last_good_chec
         assert stderr.strip().splitlines()[-1] == lines[0]
     else:
         assert not (run_dir / "checkpoint.pt").exists()
+
+
+def test_a_completed_run_is_never_started_over_nor_touched_by_resume(completed_runs, tmp_path):
+    # Without a checkpoint (--checkpoint-every 0, or a copy collect.py made): it used to start over.
+    script = SCRIPTS[0]  # the shared block's logic: one script shows it
+    run_dir, copy = tmp_path / "run", tmp_path / "collected"
+    run_ok(script, *TINY[script], "--no-cuda", "--checkpoint-every", "0", "--run-dir", str(run_dir))
+    assert not (run_dir / "checkpoint.pt").exists() and read_summary(run_dir)["completed"] is True
+    tool = [sys.executable, os.path.join(REPO, "experiments", "collect.py"), str(tmp_path), str(copy)]
+    subprocess.run(tool, check=True, capture_output=True, cwd=REPO)
+    copy = copy / "run"
+    assert (copy / "metrics.jsonl.gz").exists() and not (copy / "metrics.jsonl").exists()
+    other = completed_runs[script]
+    for path in (run_dir, copy, other):
+        files = {p.name: p.read_bytes() for p in path.iterdir()}
+        for flags in (["--resume", str(path)], ["--resume", str(path), "--run-dir", str(path)]):  # its own dir
+            stdout, stderr = run_ok(script, *flags)
+            assert stdout == f"{path} holds a completed run ({UPDATES} updates): nothing to resume\n", stdout
+            assert stderr == "" and {p.name: p.read_bytes() for p in path.iterdir()} == files
+    # Another run's dir beside --resume: refused, and neither dir is touched.
+    files = {p.name: p.read_bytes() for p in other.iterdir()}
+    rc, _, stderr = finish(start(script, "--resume", str(run_dir), "--run-dir", str(other)))
+    assert rc == 2 and stderr == f"error: --run-dir {other} cannot be given beside --resume {run_dir}: a run " \
+                                 "continues in its own dir\n", stderr
+    assert {p.name: p.read_bytes() for p in other.iterdir()} == files
+
+
+def file_size_limit(limit):
+    """For Popen(preexec_fn=...): no file of the process may grow past `limit` bytes, the write failing with
+    EFBIG (SIGXFSZ ignored), as a full disk fails it: the test's stand-in for a small tmpfs."""
+    def limit_file_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    return limit_file_size
+
+
+def strict_rows(run_dir):
+    def refuse_constant(name):
+        raise ValueError(f"{name} is not strict JSON")
+    with open(run_dir / "metrics.jsonl") as f:
+        return [json.loads(line, parse_constant=refuse_constant) for line in f]
+
+
+@pytest.mark.parametrize("case", ["checkpoint too large", "metrics row cut short"])
+def test_a_write_that_fails_stops_in_one_line_with_consistent_files_and_resumes(case, tmp_path):
+    # A checkpoint is ~1.4 MB, the summary ~2 KB, a row ~300 bytes: a checkpoint that does not fit, or a
+    # metrics.jsonl that fills the room after a dozen rows (and a row written in part).
+    script, run_dir = SCRIPTS[0], tmp_path / "run"
+    flags, limit = {"checkpoint too large": (["--checkpoint-every", "3"], 100_000),
+                    "metrics row cut short": (["--checkpoint-every", "0"], 4_000)}[case]
+    flags = ["--num-tasks", "2", "--updates-per-task", "30", "--max-episode-steps", "20", "--no-cuda", *flags]
+    process = subprocess.Popen(command(script, *flags, "--run-dir", str(run_dir)), cwd=REPO, env=ENV, text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=file_size_limit(limit))
+    rc, _, stderr = finish(process)
+    rows, summary = strict_rows(run_dir), read_summary(run_dir)
+    updates = 3 if case == "checkpoint too large" else len(rows)
+    path = run_dir / ("checkpoint.pt" if case == "checkpoint too large" else "metrics.jsonl")
+    assert rc == 2 and stderr == (f"error: [Errno 27] File too large: '{path}', in update {updates + 1}/60; {run_dir} "
+                                  f"holds its metrics and no checkpoint yet: continue with --resume {run_dir}\n"), stderr
+    assert 2 < len(rows) == updates == summary["updates"] and summary["completed"] is False
+    assert [row["update"] for row in rows] == list(range(1, updates + 1))
+    assert sorted(p.name for p in run_dir.iterdir()) == ["metrics.jsonl", "summary.json"]  # no .tmp left
+    # With room again, --resume finishes it (from the start: there was no checkpoint).
+    run_ok(script, "--resume", str(run_dir))
+    assert len(strict_rows(run_dir)) == 60 and read_summary(run_dir)["completed"] is True
+
+
+def test_metrics_rows_are_strict_json(tmp_path):
+    # Rewards scaled to 1e308 overflow the value targets: the losses are not finite (TRAC skips those steps).
+    script, run_dir = SCRIPTS[0], tmp_path / "run"
+    run_ok(script, "--num-tasks", "1", "--updates-per-task", "3", "--max-episode-steps", "20", "--no-cuda",
+           "--reward-scale", "1e308", "--run-dir", str(run_dir))
+    rows = strict_rows(run_dir)  # no NaN or Infinity token
+    assert len(rows) == 3 and all(row["value_loss"] is None and row["nonfinite_steps"] > 0 for row in rows)
+    assert math.isfinite(rows[-1]["entropy"])
+    json.loads((run_dir / "summary.json").read_text(), parse_constant=lambda name: pytest.fail(name))
+
+
+def test_ctrl_c_while_importing_is_one_line_and_exit_code_130(tmp_path):
+    script = SCRIPTS[0]
+    process = start(script, *TINY[script], "--no-cuda", "--run-dir", str(tmp_path / "run"))
+    deadline = time.time() + 120
+    while "libtorch" not in open(f"/proc/{process.pid}/maps").read():  # inside `import torch`
+        assert process.poll() is None and time.time() < deadline
+        time.sleep(0.005)
+    process.send_signal(signal.SIGINT)
+    rc, stdout, stderr = finish(process)
+    assert rc == 130 and stdout == "" and stderr.strip() == "interrupted while starting", (rc, stderr[-2000:])
+    assert not (tmp_path / "run").exists()
