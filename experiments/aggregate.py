@@ -334,6 +334,9 @@ def return_range(groups: dict, env: str, methods: list) -> tuple:
     """The lowest and highest episode_return of any update of any run of env and those methods."""
     returns = [row["episode_return"] for m in methods for run in groups.get((env, m), []) for row in run.rows
                if row.get("episode_return") is not None]
+    if not returns or min(returns) == max(returns):  # nothing to map to [0, 1]
+        sys.exit(f"error: {env} cannot be normalized: " + (
+            f"every episode_return of its runs is {returns[0]:g}" if returns else "its runs have no finished episode"))
     return min(returns), max(returns)
 
 
@@ -425,9 +428,10 @@ def main() -> None:
         return
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
     groups = group_runs(runs)
+    normalized = normalized_table(runs, groups, methods, args.ours) if args.normalized else None  # may refuse: first
     print(table1(runs, groups, methods, args.scale, args.decimals, args.ours, args.baseline))
     if args.normalized:
-        print("\n" + normalized_table(runs, groups, methods, args.ours))
+        print("\n" + normalized)
     if args.difference:
         print("\n" + difference_table(runs, groups, methods, args.scale, args.decimals, args.ours))
     if args.per_task:

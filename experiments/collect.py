@@ -6,8 +6,9 @@ gzipped, and the sweep's recorded command, with every path made relative to the 
 A run dir <src>/<env>/<method>/seed<k> becomes <dst>/<env>/<method>/seed<k>; runs that did not
 complete are left out, and so are copies already collected (a sweep folder seeded with the results
 tree holds them, with metrics.jsonl.gz in place of metrics.jsonl). A run whose copy in <dst> already
-has the same bytes is counted apart and not rewritten, so the count of copies says what is new or
-changed. The copies hold no path of this machine, so a later `sweep.py --out <dst>` with the same
+has the same bytes is counted apart and not rewritten; a <dst> run dir that holds another copy (another
+run, or the same one rerun) is never replaced: the command refuses, in one line and before copying
+anything, naming it. The copies hold no path of this machine, so a later `sweep.py --out <dst>` with the same
 grid skips them as completed and runs only the rest.
 """
 
@@ -19,19 +20,19 @@ import os
 import sys
 
 
-def collect(src_dir: str, dst_dir: str) -> str:
-    """Copy one run dir if it completed; say which it was: "copied", "unchanged" (<dst> already holds the
-    same bytes), "already collected", "incomplete"."""
+def plan(src_dir: str, dst_dir: str) -> tuple:
+    """(what a run dir is, the files its copy holds): "copy", "unchanged" (<dst> already holds the same
+    bytes), "different" (<dst> holds another copy), "already collected", "incomplete"."""
     try:
         with open(os.path.join(src_dir, "summary.json")) as f:
             summary = json.load(f)
     except (OSError, ValueError):
-        return "incomplete"
+        return "incomplete", {}
     metrics = os.path.join(src_dir, "metrics.jsonl")
     if summary.get("completed") and not os.path.isfile(metrics) and os.path.isfile(metrics + ".gz"):
-        return "already collected"
+        return "already collected", {}
     if not summary.get("completed") or not os.path.isfile(metrics):
-        return "incomplete"
+        return "incomplete", {}
     summary["args"] = {**summary["args"], "run_dir": dst_dir, "resume": None}
     files = {"summary.json": json.dumps(summary, indent=2).encode()}
     packed = io.BytesIO()
@@ -46,13 +47,18 @@ def collect(src_dir: str, dst_dir: str) -> str:
         if "--run-dir" in flags:
             flags[flags.index("--run-dir") + 1] = dst_dir
         files["sweep_command.json"] = json.dumps({"command": ["python", os.path.basename(command[1]), *flags]}).encode()
-    if all(read_bytes(os.path.join(dst_dir, name)) == data for name, data in files.items()):
-        return "unchanged"
+    found = [read_bytes(os.path.join(dst_dir, name)) for name in ("summary.json", "metrics.jsonl.gz", "metrics.jsonl",
+                                                                   "checkpoint.pt", "sweep_command.json")]
+    if [read_bytes(os.path.join(dst_dir, name)) for name in files] == list(files.values()):
+        return "unchanged", files
+    return ("different" if any(data is not None for data in found) else "copy"), files
+
+
+def write(dst_dir: str, files: dict) -> None:
     os.makedirs(dst_dir, exist_ok=True)
     for name, data in files.items():
         with open(os.path.join(dst_dir, name), "wb") as f:
             f.write(data)
-    return "copied"
 
 
 def read_bytes(path: str) -> bytes | None:
@@ -70,11 +76,21 @@ def main() -> int:
     args = parser.parse_args()
     if not os.path.isdir(args.src):
         sys.exit(f"error: {args.src} is not a folder")
-    counts = {"copied": 0, "unchanged": 0, "already collected": 0, "incomplete": 0}
+    counts, plans = {"copied": 0, "unchanged": 0, "already collected": 0, "incomplete": 0}, []
     for path, dirs, files in sorted(os.walk(args.src)):
         dirs.sort()
         if "summary.json" in files:
-            counts[collect(path, os.path.join(args.dst, os.path.relpath(path, args.src)))] += 1
+            dst_dir = os.path.join(args.dst, os.path.relpath(path, args.src))
+            plans.append((path, dst_dir, *plan(path, dst_dir)))
+    different = [(src_dir, dst_dir) for src_dir, dst_dir, state, _ in plans if state == "different"]
+    if different:
+        more = f" (and {len(different) - 1} more)" if len(different) > 1 else ""
+        sys.exit(f"error: {different[0][1]} already holds another copy of a run than {different[0][0]}{more}: "
+                 "nothing copied; move it away to replace it")
+    for src_dir, dst_dir, state, files in plans:
+        if state == "copy":
+            write(dst_dir, files)
+        counts["copied" if state == "copy" else state] += 1
     print(f"collect: {counts['copied']} completed runs copied into {args.dst}; {counts['unchanged']} already there "
           f"unchanged, {counts['already collected']} already collected and {counts['incomplete']} not completed, "
           "left out")

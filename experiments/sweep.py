@@ -15,6 +15,7 @@ methods: a run dir's name and the table's column come from the same function.
 """
 
 import argparse
+import fcntl
 import json
 import os
 import shlex
@@ -251,6 +252,13 @@ def plan_run(python, script, env, method, seed, out, extra, custom, parameters) 
         extra_args = parse_flags(extra)
     except ValueError as error:
         fail(f"the flags after --: {error}")
+    # The grid sets the env, the seed, the run dir and the method's flags: the same flag after "--" would win
+    # over it, running another run than the one the grid names (and two runs in one dir).
+    grid_set = {"env_id", "games", "seed", "run_dir", "resume", *parse_flags(flags)}
+    clash = [name for name in extra_args if name in grid_set]
+    if clash:
+        fail(f"--{clash[0].replace('_', '-')} after -- is set by the grid itself (method {method} sets "
+             f"{shlex.join(flags) or 'no flag'}; --envs, --seeds and --out set the env, seed and run dir): drop it")
     label_args = {**parse_flags(flags), **extra_args, ("games" if atari else "env_id"): env_flag_value}
     method_name = method_of(label_args, script, custom)
     name = f"{env_label(label_args)}/{method_name}/seed{seed}"
@@ -320,6 +328,18 @@ def clear_stale_files(run_dir: str) -> None:
             os.remove(os.path.join(run_dir, name))
 
 
+def lock_run_dir(run_dir: str):
+    """The run dir held with the scripts' own lock (an flock on the dir), as an open descriptor to close
+    once done with it; None if another process, a run of another sweep say, holds it."""
+    fd = os.open(run_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
+    except BlockingIOError:
+        os.close(fd)
+        return None
+
+
 def record_command(run: Run) -> None:
     with open(os.path.join(run.run_dir, COMMAND_FILE), "w") as f:
         json.dump({"command": run.start_command}, f)
@@ -379,11 +399,28 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
         nonlocal done, failed, interrupted
         while pending and not interrupts and len(running) < workers:
             run, state = pending.popleft()
-            command = run.resume_command if state == "resume" else run.start_command
             os.makedirs(run.run_dir, exist_ok=True)
-            if state in ("start", "changed"):
-                clear_stale_files(run.run_dir)
-                record_command(run)
+            # Under the run dir's lock, and with what it holds now (another sweep may have run it since this
+            # one looked): a dir that another process holds is left alone, its files untouched.
+            lock = lock_run_dir(run.run_dir)
+            if lock is None:
+                failed += 1
+                report("FAILED", run, " (its run dir is in use by another process: left as it is)")
+                continue
+            try:
+                summary = read_summary(run.run_dir) or {}
+                if state == "start" and summary.get("completed"):
+                    done += 1
+                    report("skipped", run, " (completed meanwhile)")
+                    continue
+                if state == "start" and os.path.isfile(os.path.join(run.run_dir, "checkpoint.pt")):
+                    state = "resume"
+                if state in ("start", "changed"):
+                    clear_stale_files(run.run_dir)
+                    record_command(run)
+            finally:
+                os.close(lock)  # the run's own process takes the lock from here
+            command = run.resume_command if state == "resume" else run.start_command
             with open(run.run_dir + ".log", "a") as log:
                 log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {state}: {shlex.join(command)}\n")
                 log.flush()

@@ -19,7 +19,7 @@ import subprocess
 import sys
 
 from sweep import (METHOD_PARAMETERS, METHODS, check_parameters, check_script_has_flags, clear_stale_files, fail,
-                   plan_run, record_command, resolve_script, run_state)
+                   lock_run_dir, plan_run, record_command, resolve_script, run_state)
 
 
 def main() -> int:
@@ -63,9 +63,13 @@ def main() -> int:
     if args.dry_run:
         return 0
     os.makedirs(run.run_dir, exist_ok=True)
-    if state == "start":
+    if state == "start":  # under the run's own lock: a dir that another process holds is left as it is
+        lock = lock_run_dir(run.run_dir)
+        if lock is None:
+            fail(f"{run.run_dir} is in use by another process: left as it is")
         clear_stale_files(run.run_dir)
         record_command(run)
+        os.close(lock)
     # Its own session, so a terminal Ctrl-C reaches it once, through us, not twice.
     process = subprocess.Popen(command, start_new_session=True)
 

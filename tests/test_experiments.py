@@ -696,6 +696,75 @@ def test_sweep_bad_input_fails_at_once(tmp_path):
     assert not os.listdir(tmp_path)
 
 
+def test_a_second_copy_of_a_running_sweep_leaves_the_live_run_alone(tmp_path):
+    # The same command twice: the second finds the run dir locked by the first's run and touches nothing
+    # (its stale-file clean-up used to delete the live run's files first).
+    out = tmp_path / "sweep"
+    run_dir = out / "CartPole-v1" / "adam" / "seed1"
+    args = ["--script", CONTROL, "--envs", "CartPole-v1", "--methods", "adam", "--seeds", "1", "--out", out, "--",
+            "--num-tasks", "2", "--updates-per-task", "5000", "--max-episode-steps", "20", "--no-cuda"]
+    first = subprocess.Popen([sys.executable, os.path.join(EXPERIMENTS, "sweep.py"), *map(str, args)], cwd=REPO,
+                             text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.time() + 120
+    while not ((run_dir / "metrics.jsonl").exists() and (run_dir / "metrics.jsonl").stat().st_size > 0):
+        assert time.time() < deadline and first.poll() is None, "the run never started"
+        time.sleep(0.02)
+    second = tool("sweep.py", *args, expect_rc=1).stdout
+    assert "FAILED   CartPole-v1/adam/seed1 (its run dir is in use by another process: left as it is)" in second
+    assert (run_dir / "metrics.jsonl").exists() and (run_dir / "summary.json").exists()
+    first.send_signal(signal.SIGINT)
+    first_out, _ = first.communicate(timeout=120)
+    assert first.returncode == 130 and "stopped  CartPole-v1/adam/seed1" in first_out, first_out
+    rows, summary = read_metrics(run_dir), read_summary(run_dir)
+    assert [row["update"] for row in rows] == list(range(1, summary["updates"] + 1)) and len(rows) > 1
+    assert (run_dir / "checkpoint.pt").exists() and summary["completed"] is False
+
+
+def test_flags_after_the_dashes_that_the_grid_sets_are_refused(tmp_path):
+    grid = ["--script", CONTROL, "--envs", "CartPole-v1", "--methods", "adam,adam_lr", "--learning-rate", "0.001",
+            "--seeds", "1-2", "--out", tmp_path / "out", "--dry-run", "--"]
+    for flags, name in ((["--seed", "5"], "--seed"), (["--env-id", "Acrobot-v1"], "--env-id"),
+                        (["--run-dir", tmp_path / "x"], "--run-dir"), (["--optimizer", "trac"], "--optimizer"),
+                        (["--learning-rate=0.1"], "--learning-rate"), (["--resume", tmp_path], "--resume")):
+        result = tool("sweep.py", *grid, *flags, expect_rc=1)
+        assert result.stdout == "" and result.stderr.count("\n") == 1, result.stderr
+        assert result.stderr.startswith(f"error: {name} after -- is set by the grid itself (method adam"), result.stderr
+    # A flag that the grid leaves alone still goes to every run.
+    plan = tool("sweep.py", *grid[:5], "adam", *grid[8:], "--learning-rate", "0.001").stdout.splitlines()
+    assert len(plan) == 2 and all("adam_lr-0.001" in line and line.split("  #")[0].endswith("--learning-rate 0.001")
+                                  for line in plan), plan
+    assert not (tmp_path / "out").exists()
+
+
+def test_collect_refuses_to_replace_another_copy_of_a_run(tmp_path):
+    src = tmp_path / "src"
+    write_run(src, "CartPole-v1", ADAM, 1, [10, 20, 30])
+    assert "1 completed runs copied" in tool("collect.py", src, tmp_path / "dst").stdout
+    copy = next((tmp_path / "dst").iterdir())
+    before = {path.name: path.read_bytes() for path in copy.iterdir()}
+    # The run made again with other numbers, and a second run beside it: nothing is copied.
+    run_dir = next(src.iterdir())
+    summary = read_summary(run_dir)
+    (run_dir / "summary.json").write_text(json.dumps({**summary, "cumulative_reward": 1.0}))
+    write_run(src, "CartPole-v1", ADAM, 2, [1, 2, 3])
+    result = tool("collect.py", src, tmp_path / "dst", expect_rc=1)
+    assert result.stdout == "" and result.stderr == (f"error: {copy} already holds another copy of a run than "
+                                                     f"{run_dir}: nothing copied; move it away to replace it\n")
+    assert {path.name: path.read_bytes() for path in copy.iterdir()} == before
+    assert sorted(path.name for path in (tmp_path / "dst").iterdir()) == [copy.name]
+
+
+@pytest.mark.parametrize("returns, reason", [([None] * 6, "its runs have no finished episode"),
+                                             ([5] * 6, "every episode_return of its runs is 5")])
+def test_normalized_names_the_env_that_cannot_be_normalized(hand_made_runs, returns, reason):
+    for method_args, seed in ((ADAM, 1), (TRAC, 1)):
+        write_run(hand_made_runs / "pendulum", "Pendulum-v1", method_args, seed, returns)
+    result = tool("aggregate.py", hand_made_runs, "--normalized", "--methods", "adam,trac", expect_rc=1)
+    # (the notes before it are the hand-made tree's: an incomplete run and a repeated one, left out)
+    assert result.stdout == "" and "Traceback" not in result.stderr and "Warning" not in result.stderr
+    assert result.stderr.splitlines()[-1] == f"error: Pendulum-v1 cannot be normalized: {reason}", result.stderr
+
+
 # ---------------------------------------------------------------- W&B sweep, offline
 
 def test_wandb_sweep_config_and_entry_point(tmp_path):
