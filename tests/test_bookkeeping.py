@@ -124,7 +124,8 @@ def malicious_checkpoint(path, marker):
 # Refusals whose check is the script's own: its validation, its memory estimate, its warm start and
 # its name in the checkpoint (each also shows that the script refuses before it builds an env).
 SCRIPT_SPECIFIC_REFUSALS = ("non-finite learning rate", "no memory for the size", "warm start longer than the run",
-                            "checkpoint of another script", "negative seed", "seed of 2**32", "a billion tasks")
+                            "checkpoint of another script", "negative seed", "seed of 2**32", "a billion tasks",
+                            "a batch of one")
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
