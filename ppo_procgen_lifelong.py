@@ -324,8 +324,7 @@ def refuse(message: str) -> None:
 
 
 def parse_cli():
-    """(args, checkpoint): the command line's flags, or with --resume the run's own, refused in one line when they
-    cannot make a run (validate_args: the script's checks; memory_needs: the bytes its sizes need)."""
+    """(args, checkpoint): the command line's flags, or with --resume the run's own; refused in one line if unusable."""
     args, checkpoint = tyro.cli(Args), None
     if args.resume is not None:
         run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from sweep import (METHODS, arg_defaults, env_label, method_of, parameter_type, parse_method_specs, suite_of,
-                   swept_parameter)
+from sweep import (METHODS, SummaryError, arg_defaults, env_label, method_of, parameter_type, parse_method_specs,
+                   read_summary, suite_of, swept_parameter)
 
 SUITE_ORDER = ("control", "procgen", "atari")
 
@@ -65,17 +65,15 @@ class RunFileError(Exception):
 SUMMARY_FIELDS = ("script", "seed", "completed", "updates", "cumulative_reward")
 
 
-def read_summary(path: str) -> dict:
+def table_summary(run_dir: str) -> dict:
+    """sweep.read_summary, with the fields the tables need: RunFileError names the file and what is wrong."""
     try:
-        with open(path) as f:
-            summary = json.load(f)
-    except (OSError, ValueError) as error:  # ValueError: not JSON, or not text at all
-        raise RunFileError(f"{path} is not readable JSON ({error})") from None
-    if not isinstance(summary, dict):
-        raise RunFileError(f"{path} holds a {type(summary).__name__}, not a JSON object")
+        summary = read_summary(run_dir)
+    except SummaryError as error:
+        raise RunFileError(str(error)) from None
     missing = [field for field in SUMMARY_FIELDS if field not in summary]
     if missing:
-        raise RunFileError(f"{path} lacks {', '.join(missing)}")
+        raise RunFileError(f"{os.path.join(run_dir, 'summary.json')} lacks {', '.join(missing)}")
     return summary
 
 
@@ -152,7 +150,7 @@ def load_runs(roots: list, include_incomplete: bool = False, custom: dict = None
                 left_out += 1
                 continue
             try:
-                summary = read_summary(os.path.join(path, "summary.json"))
+                summary = table_summary(path)
                 if not summary["completed"] and not include_incomplete:
                     incomplete += 1
                     continue

@@ -19,14 +19,15 @@ import json
 import os
 import sys
 
+from sweep import SummaryError, read_summary
+
 
 def plan(src_dir: str, dst_dir: str) -> tuple:
     """(what a run dir is, the files its copy holds): "copy", "unchanged" (<dst> already holds the same
     bytes), "different" (<dst> holds another copy), "already collected", "incomplete"."""
     try:
-        with open(os.path.join(src_dir, "summary.json")) as f:
-            summary = json.load(f)
-    except (OSError, ValueError):
+        summary = read_summary(src_dir)
+    except SummaryError:
         return "incomplete", {}
     metrics = os.path.join(src_dir, "metrics.jsonl")
     if summary.get("completed") and not os.path.isfile(metrics) and os.path.isfile(metrics + ".gz"):

@@ -297,11 +297,28 @@ def plan_run(python, script, env, method, seed, out, extra, custom, parameters) 
     return Run(name, env_label(label_args), method_name, seed, run_dir, start, resume)
 
 
-def read_summary(run_dir: str):
+class SummaryError(Exception):
+    """A summary.json that is missing, not JSON or not a JSON object; the message names it and why."""
+
+
+def read_summary(run_dir: str) -> dict:
+    """The run dir's summary.json, the one way experiments/ reads it; SummaryError if it cannot be read as an object."""
+    path = os.path.join(run_dir, "summary.json")
     try:
-        with open(os.path.join(run_dir, "summary.json")) as f:
-            return json.load(f)
-    except (OSError, ValueError):
+        with open(path) as f:
+            summary = json.load(f)
+    except (OSError, ValueError) as error:  # ValueError: not JSON, or not text at all
+        raise SummaryError(f"{path} is not readable JSON ({error})") from None
+    if not isinstance(summary, dict):
+        raise SummaryError(f"{path} holds a {type(summary).__name__}, not a JSON object")
+    return summary
+
+
+def summary_or_none(run_dir: str):
+    """read_summary, or None where the run dir has no readable summary (a run not started yet, or torn)."""
+    try:
+        return read_summary(run_dir)
+    except SummaryError:
         return None
 
 
@@ -334,7 +351,7 @@ def run_state(run: Run, custom: dict = None) -> tuple:
     recorded = recorded_flags(run.run_dir)
     if recorded is not None and recorded != script_and_flags(run.start_command):
         return "changed", f"{run.name} was started with {shlex.join(recorded)}"
-    summary = read_summary(run.run_dir)
+    summary = summary_or_none(run.run_dir)
     if summary is not None:
         saved = summary.get("args", {})
         script = summary.get("script", run.start_command[1])
@@ -435,7 +452,7 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
                 report("FAILED", run, " (its run dir is in use by another process: left as it is)")
                 continue
             try:
-                summary = read_summary(run.run_dir) or {}
+                summary = summary_or_none(run.run_dir) or {}
                 if state == "start" and summary.get("completed"):
                     done += 1
                     report("skipped", run, " (completed meanwhile)")
@@ -480,7 +497,7 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
             if process.returncode == 0:
                 done += 1
                 durations.append(elapsed)
-                summary = read_summary(run.run_dir) or {}
+                summary = summary_or_none(run.run_dir) or {}
                 report("done", run, f" in {duration(elapsed)}, cumulative reward {summary.get('cumulative_reward')}")
             elif interrupts and process.returncode in (130, -signal.SIGINT):
                 # 130: it saved a checkpoint; killed by the second SIGINT: its last periodic one stands.

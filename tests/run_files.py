@@ -1,10 +1,15 @@
-"""What the tests share: the environment the scripts run in, waiting for them, and readers for a run dir's outputs."""
+"""What the tests share: the environment the scripts run in, waiting for them, readers for a run dir's outputs, and
+the metric as experiments/aggregate.py computes it (its own tests check it by hand)."""
 
 import json
 import os
+import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "experiments"))
+from aggregate import cumulative_reward, task_mean_returns  # noqa: E402, F401  (for the script tests)
+from sweep import read_summary  # noqa: E402, F401  (the one reader of summary.json)
 # For the scripts run as subprocesses: one torch thread (on a loaded 2-core machine OpenMP's spinning
 # threads can turn seconds into minutes), and W&B offline, so that --track runs without a login.
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
@@ -19,11 +24,6 @@ def finish(process, timeout=300):
 def read_metrics(run_dir):
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         return [json.loads(line) for line in f]
-
-
-def read_summary(run_dir):
-    with open(os.path.join(run_dir, "summary.json")) as f:
-        return json.load(f)
 
 
 def wandb_run_ids(run_dir):

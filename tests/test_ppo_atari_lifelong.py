@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from run_files import ENV, REPO, read_metrics, read_summary, untimed  # noqa: E402
+from run_files import ENV, REPO, cumulative_reward, read_metrics, read_summary, task_mean_returns, untimed  # noqa: E402
 
 SCRIPT = os.path.join(REPO, "ppo_atari_lifelong.py")
 # Two 6-action games that score within a few steps of random play (in multiples of 10 points);
@@ -37,23 +37,6 @@ UPDATES = 4  # 2 tasks x 128 // 64
 
 def run_script(*flags, timeout=300):
     return subprocess.run([sys.executable, SCRIPT, *flags], capture_output=True, text=True, timeout=timeout, env=ENV, cwd=REPO)
-
-
-def expected_cumulative_reward(rows):
-    total, last = 0.0, 0.0
-    for row in rows:
-        if row["episode_return"] is not None:
-            last = row["episode_return"]
-        total += last
-    return total
-
-
-def expected_task_means(rows, num_tasks):
-    means = []
-    for task in range(num_tasks):
-        returns = [r["episode_return"] for r in rows if r["task"] == task and r["episode_return"] is not None]
-        means.append(sum(returns) / len(returns) if returns else None)
-    return means
 
 
 @pytest.fixture(scope="module")
@@ -105,9 +88,9 @@ def test_tasks_switch_games_and_summary_matches_metrics(tiny_runs, optimizer):
     assert summary["updates"] == UPDATES
     assert summary["total_timesteps"] == rows[-1]["global_step"]
     assert summary["completed"] is True
-    assert summary["cumulative_reward"] == pytest.approx(expected_cumulative_reward(rows))
+    assert summary["cumulative_reward"] == pytest.approx(cumulative_reward(rows))
     assert summary["cumulative_reward"] > 0
-    assert summary["task_mean_return"] == pytest.approx(expected_task_means(rows, 2))
+    assert summary["task_mean_return"] == pytest.approx(task_mean_returns(rows, 2))
     assert summary["final_scale"] == rows[-1]["scale"]
     assert summary["args"]["games"] == "UpNDown,Galaxian"
     assert summary["args"]["optimizer"] == optimizer
@@ -197,8 +180,8 @@ def test_sigint_then_resume_completes_without_gaps(tmp_path):
     assert summary["completed"] is True and summary["updates"] == total_updates
     assert summary["num_tasks"] == 3
     assert summary["total_timesteps"] == total_updates * BATCH
-    assert summary["cumulative_reward"] == pytest.approx(expected_cumulative_reward(rows))
-    assert summary["task_mean_return"] == pytest.approx(expected_task_means(rows, 3))
+    assert summary["cumulative_reward"] == pytest.approx(cumulative_reward(rows))
+    assert summary["task_mean_return"] == pytest.approx(task_mean_returns(rows, 3))
     # --reward-processing normalize: the statistics start afresh at each game (the last one has seen
     # its 3 updates x 32 steps x 2 envs only), and PPO learned from the clipped, normalized rewards.
     normalizer = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["reward_normalizer"]

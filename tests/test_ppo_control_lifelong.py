@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from run_files import ENV, REPO, read_metrics, read_summary, wandb_run_ids
+from run_files import ENV, REPO, cumulative_reward, read_metrics, read_summary, task_mean_returns, untimed, wandb_run_ids
 
 SCRIPT = os.path.join(REPO, "ppo_control_lifelong.py")
 sys.path.insert(0, str(REPO))
@@ -41,10 +41,6 @@ def run(run_dir, flags, expect_rc=0):
     return result
 
 
-def without_timing(rows):
-    return [{k: v for k, v in row.items() if k != "sps"} for row in rows]
-
-
 def check_summary_matches_metrics(run_dir, num_tasks, updates_per_task, completed=True):
     rows, summary = read_metrics(run_dir), read_summary(run_dir)
     updates = len(rows)
@@ -54,16 +50,8 @@ def check_summary_matches_metrics(run_dir, num_tasks, updates_per_task, complete
     assert summary["updates"] == updates
     assert summary["num_tasks"] == num_tasks and summary["updates_per_task"] == updates_per_task
     assert summary["total_timesteps"] == rows[-1]["global_step"] == sum(row["batch_size"] for row in rows)
-    cumulative, last = 0.0, 0.0
-    for row in rows:
-        if row["episode_return"] is not None:
-            last = row["episode_return"]
-        cumulative += last
-    assert summary["cumulative_reward"] == pytest.approx(cumulative)
-    for task in range(num_tasks):
-        returns = [r["episode_return"] for r in rows if r["task"] == task and r["episode_return"] is not None]
-        expected = sum(returns) / len(returns) if returns else None
-        assert summary["task_mean_return"][task] == pytest.approx(expected)
+    assert summary["cumulative_reward"] == pytest.approx(cumulative_reward(rows))
+    assert summary["task_mean_return"] == pytest.approx(task_mean_returns(rows, num_tasks))
     assert summary["final_scale"] == rows[-1]["scale"]
     assert summary["script"] == "ppo_control_lifelong.py"
     for row in rows:
@@ -114,7 +102,7 @@ def test_cartpole_trac_outputs_and_determinism(reference_run, tmp_path):
 
     # Same seed, same flags: the same metrics, timing aside.
     run(tmp_path / "again", REFERENCE)
-    assert without_timing(read_metrics(tmp_path / "again")) == without_timing(rows)
+    assert untimed(read_metrics(tmp_path / "again")) == untimed(rows)
 
 
 def test_cartpole_adam_sees_the_same_tasks(reference_run, adam_run):
@@ -287,7 +275,7 @@ def test_ctrl_c_or_sigterm_then_resume_matches_uninterrupted(stop_signal, track,
     run(tmp_path, ["--resume", str(tmp_path)])
     rows, _ = check_summary_matches_metrics(tmp_path, 3, 6)
     assert len(rows) == REFERENCE_UPDATES
-    assert without_timing(rows) == without_timing(read_metrics(reference_run))
+    assert untimed(rows) == untimed(read_metrics(reference_run))
     if track:  # the resumed session logs to the first one's W&B run
         run_id = load_checkpoint(tmp_path)["wandb_run_id"]
         assert wandb_run_ids(tmp_path) == [run_id, run_id]
@@ -305,7 +293,7 @@ def test_hard_kill_then_resume_from_periodic_checkpoint(reference_run, tmp_path)
 
     run(tmp_path, ["--resume", str(tmp_path)])
     rows, _ = check_summary_matches_metrics(tmp_path, 3, 6)
-    assert without_timing(rows) == without_timing(read_metrics(reference_run))
+    assert untimed(rows) == untimed(read_metrics(reference_run))
 
 
 # The script's pieces, imported (its run is under __main__).
@@ -387,7 +375,7 @@ def test_mechanic_logs_its_scale_and_resumes_bit_for_bit(store_delta, tmp_path):
     process.kill()
     process.wait(timeout=60)
     run(tmp_path / "killed", ["--resume", str(tmp_path / "killed")])
-    assert without_timing(read_metrics(tmp_path / "killed")) == without_timing(rows)
+    assert untimed(read_metrics(tmp_path / "killed")) == untimed(rows)
 
 
 def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resumes_bit_for_bit(tmp_path):
@@ -413,7 +401,7 @@ def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resum
     process.kill()
     process.wait(timeout=60)
     run(tmp_path / "killed", ["--resume", str(tmp_path / "killed")])
-    assert without_timing(read_metrics(tmp_path / "killed")) == without_timing(rows)
+    assert untimed(read_metrics(tmp_path / "killed")) == untimed(rows)
 
 
 def test_trac_betas_and_eps_reach_trac_in_every_construction(tmp_path):

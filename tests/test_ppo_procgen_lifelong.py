@@ -12,7 +12,8 @@ import zlib
 import numpy as np
 import pytest
 import torch
-from run_files import ENV, REPO, finish, read_metrics, read_summary, untimed, wandb_run_ids  # noqa: E402
+from run_files import (ENV, REPO, cumulative_reward, finish, read_metrics, read_summary, task_mean_returns,  # noqa: E402
+                       untimed, wandb_run_ids)
 
 SCRIPT = REPO / "ppo_procgen_lifelong.py"
 
@@ -59,26 +60,14 @@ def check_run(run_dir, rows, summary, optimizer, completed=True):
             assert math.isfinite(r[key]), (key, r)
         assert 0 < r["entropy"] <= math.log(15) + 1e-6
         assert (r["episode_return"] is None) == (r["episodes"] == 0)
-    cumulative, most_recent = 0.0, 0.0
-    per_task = [[] for _ in range(NUM_TASKS)]
-    for r in rows:
-        if r["episode_return"] is not None:
-            most_recent = r["episode_return"]
-            per_task[r["task"]].append(r["episode_return"])
-        cumulative += most_recent
     assert summary["script"] == "ppo_procgen_lifelong.py"
     assert summary["env_id"] == GAME and summary["optimizer"] == optimizer and summary["seed"] == 1
     assert summary["num_tasks"] == NUM_TASKS and summary["steps_per_task"] == BATCH * UPDATES_PER_TASK
     assert summary["updates"] == len(rows)
     assert summary["total_timesteps"] == len(rows) * BATCH
     assert summary["completed"] is completed
-    assert math.isclose(summary["cumulative_reward"], cumulative, rel_tol=1e-9, abs_tol=1e-9)
-    assert len(summary["task_mean_return"]) == NUM_TASKS
-    for got, returns in zip(summary["task_mean_return"], per_task):
-        if returns:
-            assert math.isclose(got, sum(returns) / len(returns), rel_tol=1e-9)
-        else:
-            assert got is None
+    assert math.isclose(summary["cumulative_reward"], cumulative_reward(rows), rel_tol=1e-9, abs_tol=1e-9)
+    assert summary["task_mean_return"] == pytest.approx(task_mean_returns(rows, NUM_TASKS), rel=1e-9)
     assert summary["final_scale"] == rows[-1]["scale"]
     assert summary["wall_time_s"] > 0 and summary["sps"] > 0
     assert summary["args"]["num_envs"] == NUM_ENVS and summary["args"]["env_id"] == GAME
