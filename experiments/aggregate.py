@@ -32,8 +32,18 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from sweep import (METHODS, SummaryError, arg_defaults, env_label, method_of, parameter_type, parse_method_specs,
-                   read_summary, suite_of, swept_parameter)
+from sweep import (
+    METHODS,
+    SummaryError,
+    arg_defaults,
+    env_label,
+    method_of,
+    parameter_type,
+    parse_method_specs,
+    read_summary,
+    suite_of,
+    swept_parameter,
+)
 
 SUITE_ORDER = ("control", "procgen", "atari")
 

@@ -25,8 +25,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from aggregate import (carried_returns, cumulative_reward, group_runs, keep_methods, load_runs,  # noqa: E402
-                       normalized_scores, ordered_envs, ordered_methods)
+from aggregate import (  # noqa: E402
+    carried_returns,
+    cumulative_reward,
+    group_runs,
+    keep_methods,
+    load_runs,
+    normalized_scores,
+    ordered_envs,
+    ordered_methods,
+)
 from sweep import METHOD_PARAMETERS, METHODS, parse_method_specs, swept_parameter  # noqa: E402
 
 # A table method has one colour in every figure: its place in the table picks it from a qualitative

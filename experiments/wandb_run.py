@@ -18,8 +18,20 @@ import signal
 import subprocess
 import sys
 
-from sweep import (METHOD_PARAMETERS, METHODS, check_parameters, check_script_has_flags, clear_stale_files, fail,
-                   lock_run_dir, parameter_type, plan_run, record_command, resolve_script, run_state)
+from sweep import (
+    METHOD_PARAMETERS,
+    METHODS,
+    check_parameters,
+    check_script_has_flags,
+    clear_stale_files,
+    fail,
+    lock_run_dir,
+    parameter_type,
+    plan_run,
+    record_command,
+    resolve_script,
+    run_state,
+)
 
 
 def main() -> int:

@@ -16,8 +16,7 @@ import json
 import shlex
 import sys
 
-from sweep import (REPO_ROOT, add_grid_arguments, check_script_has_flags, fail, parse_grid, plan_run,
-                   split_off_extra, suite_of)
+from sweep import REPO_ROOT, add_grid_arguments, check_script_has_flags, fail, parse_grid, plan_run, split_off_extra, suite_of
 
 PROGRAM = "experiments/wandb_run.py"
 

@@ -10,6 +10,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "experiments"))
 from aggregate import cumulative_reward, task_mean_returns  # noqa: E402, F401  (for the script tests)
 from sweep import read_summary  # noqa: E402, F401  (the one reader of summary.json)
+
 # For the scripts run as subprocesses: one torch thread (on a loaded 2-core machine OpenMP's spinning
 # threads can turn seconds into minutes), and W&B offline, so that --track runs without a login.
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline", "WANDB_SILENT": "true"}

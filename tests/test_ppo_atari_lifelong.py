@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 import torch
+
 from run_files import ENV, REPO, cumulative_reward, read_metrics, read_summary, task_mean_returns, untimed  # noqa: E402
 
 SCRIPT = os.path.join(REPO, "ppo_atari_lifelong.py")

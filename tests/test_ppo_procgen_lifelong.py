@@ -12,8 +12,18 @@ import zlib
 import numpy as np
 import pytest
 import torch
-from run_files import (ENV, REPO, cumulative_reward, finish, read_metrics, read_summary, task_mean_returns,  # noqa: E402
-                       untimed, wandb_run_ids)
+
+from run_files import (  # noqa: E402
+    ENV,
+    REPO,
+    cumulative_reward,
+    finish,
+    read_metrics,
+    read_summary,
+    task_mean_returns,
+    untimed,
+    wandb_run_ids,
+)
 
 SCRIPT = REPO / "ppo_procgen_lifelong.py"
 
