@@ -356,6 +356,17 @@ def test_reward_to_go_is_the_reference_codes_value_target():
     assert torch.equal(other, returns)
 
 
+def assert_killed_run_resumes_bit_for_bit(run_dir, flags, rows):
+    """Kill -9 the run of these flags after its checkpoint at update 2, resume it: the rows of the uninterrupted run."""
+    process = subprocess.Popen(command(run_dir, flags + ["--checkpoint-every", "2"]), stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL, cwd=REPO)
+    wait_for_lines(run_dir / "metrics.jsonl", 3, process)
+    process.kill()
+    process.wait(timeout=60)
+    run(run_dir, ["--resume", str(run_dir)])
+    assert untimed(read_metrics(run_dir)) == untimed(rows)
+
+
 @pytest.mark.parametrize("store_delta", [False, True], ids=["recovered displacement", "stored displacement"])
 def test_mechanic_logs_its_scale_and_resumes_bit_for_bit(store_delta, tmp_path):
     flags = ["--env-id", "CartPole-v1", "--optimizer", "mechanic", "--num-tasks", "2", "--updates-per-task", "3"] + TINY
@@ -369,13 +380,7 @@ def test_mechanic_logs_its_scale_and_resumes_bit_for_bit(store_delta, tmp_path):
         assert [r["scale"] for r in read_metrics(default)] != [r["scale"] for r in rows]
     assert all(isinstance(row["scale"], float) and row["scale"] > 0 for row in rows)  # Mechanic's sum of s
     assert len({row["scale"] for row in rows}) == len(rows)
-    process = subprocess.Popen(command(tmp_path / "killed", flags + ["--checkpoint-every", "2"]),
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
-    wait_for_lines(tmp_path / "killed" / "metrics.jsonl", 3, process)
-    process.kill()
-    process.wait(timeout=60)
-    run(tmp_path / "killed", ["--resume", str(tmp_path / "killed")])
-    assert untimed(read_metrics(tmp_path / "killed")) == untimed(rows)
+    assert_killed_run_resumes_bit_for_bit(tmp_path / "killed", flags, rows)
 
 
 def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resumes_bit_for_bit(tmp_path):
@@ -395,13 +400,7 @@ def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resum
     ours = tmp_path / "ours"  # the same seed and Adam, our TRAC: another S from the first update on
     run(ours, [("trac" if flag == "trac-official" else flag) for flag in flags])
     assert [row["scale"] for row in read_metrics(ours)][0] != rows[0]["scale"]
-    process = subprocess.Popen(command(tmp_path / "killed", flags + ["--checkpoint-every", "2"]),
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
-    wait_for_lines(tmp_path / "killed" / "metrics.jsonl", 3, process)
-    process.kill()
-    process.wait(timeout=60)
-    run(tmp_path / "killed", ["--resume", str(tmp_path / "killed")])
-    assert untimed(read_metrics(tmp_path / "killed")) == untimed(rows)
+    assert_killed_run_resumes_bit_for_bit(tmp_path / "killed", flags, rows)
 
 
 def test_trac_betas_and_eps_reach_trac_in_every_construction(tmp_path):
