@@ -116,11 +116,12 @@ def leave_one_env_out_table(data: dict, envs: list, scale: float, decimals: int)
         lr = min(lrs, key=lambda v: (mean_rank[v], v))
         seeds = common_seeds(adam[target])
         own = best_lr(adam[target], seeds)
-        c = compare(adam[target][lr], trac[target])
-        paired = [trac[target][s] for s in sorted(set(adam[target][lr]) & set(trac[target]))]
+        picked = {s: adam[target][lr][s] for s in seeds}  # a pick rerun at more seeds is scored where the others are
+        c = compare(picked, trac[target])
+        paired = [trac[target][s] for s in seeds if s in trac[target]]
         rows.append([target, f"{lr_text(lr)} ({', '.join(str(rank[env][lr]) for env in others)}; {mean_rank[lr]:g})",
                      f"{lr_text(own)} (rank {rank[target][lr]} of {len(rank[target])})",
-                     cell(list(adam[target][lr].values()), decimals), cell(paired, decimals),
+                     cell(list(picked.values()), decimals), cell(paired, decimals),
                      diff_text(c, decimals), p_text(c.p)])
     return "\n".join([
         "### Leave one env out: Adam's lr picked on the other envs, scored on the target", "",
@@ -128,8 +129,8 @@ def leave_one_env_out_table(data: dict, envs: list, scale: float, decimals: int)
                         "target's own best lr (the pick's rank there)", "Adam at the pick", "TRAC, same seeds",
                         "Adam minus TRAC [95%]", "p"], rows), "",
         "Rule: in each other env the lrs are ranked by their mean cumulative reward on the seeds every lr has (1 the "
-        "best); the pick is the lr with the lowest mean rank over the other envs, ties to the smaller lr. Cells: mean ± "
-        "standard error (seeds); difference and p: paired t-test on the seeds both have."])
+        "best); the pick is the lr with the lowest mean rank over the other envs, ties to the smaller lr. It is scored on the "
+        "target's seeds that every lr has. Cells: mean ± standard error (seeds); difference and p: paired t-test on those seeds."])
 
 
 def seed_split_table(data: dict, envs: list, scale: float, decimals: int) -> str:

@@ -1,5 +1,6 @@
 """experiments/lr_selection.py's four tables, checked by hand on tiny hand-made run dirs."""
 
+import dataclasses
 import json
 import os
 import sys
@@ -105,6 +106,15 @@ def test_leave_one_env_out_by_hand(data):
     # LunarLander's target: Acrobot and CartPole give 1e-4 ranks 1 and 2, 1e-3 2 and 1 (both 1.5): the smaller, 1e-4.
     assert rows["LunarLander-v3"][:3] == ["0.0001 (1, 2; 1.5)", "0.01 (rank 3 of 3)", "-180.00 ± 0.00 (3)"]
     assert rows["LunarLander-v3"][4].startswith("-108.00 [")  # -180 against -72, -48, -96
+
+
+def test_a_pick_rerun_at_more_seeds_is_scored_on_the_sweeps_seeds(data):
+    by_seed = data["CartPole-v1"]["adam"][1e-4]
+    extra = {**data["CartPole-v1"], "adam": {**data["CartPole-v1"]["adam"], 1e-4: {
+        **by_seed, 4: dataclasses.replace(by_seed[1], seed=4, rows=[{"update": 1, "episode_return": 1000.0}])}}}
+    _, rows = markdown_rows(lr_selection.leave_one_env_out_table({**data, "CartPole-v1": extra}, list(ENVS), 1.0, 2),
+                            "### Leave one env out")
+    assert rows["CartPole-v1"][2:4] == ["150.00 ± 30.00 (3)", "180.00 ± 0.00 (3)"]  # seed 4 (1000) left out
 
 
 def test_seed_splits_by_hand(data):
