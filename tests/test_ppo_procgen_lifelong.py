@@ -77,7 +77,10 @@ def check_run(run_dir, rows, summary, optimizer, completed=True):
     assert summary["total_timesteps"] == len(rows) * BATCH
     assert summary["completed"] is completed
     assert math.isclose(summary["cumulative_reward"], cumulative_reward(rows), rel_tol=1e-9, abs_tol=1e-9)
-    assert summary["task_mean_return"] == pytest.approx(task_mean_returns(rows, NUM_TASKS), rel=1e-9)
+    expected = task_mean_returns(rows, NUM_TASKS)  # None for a task without a finished episode
+    assert [mean is None for mean in summary["task_mean_return"]] == [mean is None for mean in expected]
+    assert all(math.isclose(got, mean, rel_tol=1e-9) for got, mean in zip(summary["task_mean_return"], expected)
+               if mean is not None)
     assert summary["final_scale"] == rows[-1]["scale"]
     assert summary["wall_time_s"] > 0 and summary["sps"] > 0
     assert summary["args"]["num_envs"] == NUM_ENVS and summary["args"]["env_id"] == GAME
