@@ -40,6 +40,7 @@ from sweep import (
     method_of,
     parameter_type,
     parse_method_specs,
+    parse_seeds,
     read_summary,
     suite_of,
     swept_parameter,
@@ -485,6 +486,7 @@ def main() -> None:
     parser.add_argument("--method", action="append", default=[], metavar="NAME=FLAGS",
                         help="a custom method of the sweep, to name its runs (repeatable)")
     parser.add_argument("--methods", help="only these methods, in this order: adam,trac,l2init-5,...")
+    parser.add_argument("--seeds", help="only the runs of these seeds, e.g. 6-10 (a held-out check) or 1,3,8")
     parser.add_argument("--normalized", action="store_true",
                         help="also print the mean normalized reward (the paper's TRAC vs Mechanic table)")
     parser.add_argument("--difference", action="store_true",
@@ -496,6 +498,9 @@ def main() -> None:
         sys.exit(f"error: --scale must be positive, got {args.scale}")
     _, custom = parse_method_specs(args.method)
     runs = load_runs(args.roots, args.include_incomplete, custom)
+    if args.seeds:
+        kept = set(parse_seeds(args.seeds))
+        runs = [run for run in runs if run.seed in kept]
     if not runs:
         sys.exit("error: no runs to aggregate under " + ", ".join(args.roots))
     if args.best_setting:

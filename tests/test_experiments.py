@@ -925,3 +925,14 @@ def test_flags_of_several_values_and_runs_whose_args_hold_a_list_are_named(monke
     monkeypatch.setitem(sweep.METHOD_ARG_DEFAULTS, "betas", [0.9, 0.99])
     assert sweep.method_of({**saved, "betas": [0.5, 0.6]}, CONTROL) == "trac+betas=0.5+0.6"
     assert sweep.method_of(saved, CONTROL) == "trac"
+
+
+def test_seeds_flag_keeps_only_those_seeds(hand_made_runs):
+    # A held-out check scores a method on seeds that did not pick it: --seeds keeps those runs only.
+    counts = seeds_per_cell(tool("aggregate.py", hand_made_runs, "--seeds", "2-3").stdout)
+    assert counts[("CartPole-v1", "adam")] == 2 and counts[("CartPole-v1", "trac")] == 2
+    assert counts[("CartPole-v1", "crelu")] == 1 and counts[("Acrobot-v1", "adam")] == 1
+    out = tool("aggregate.py", hand_made_runs, "--seeds", "3", "--scale", "1", "--decimals", "0").stdout
+    assert markdown_rows(out, "### Cumulative reward")[1]["CartPole-v1"][:2] == ["36 (1)", "100 (1)"]  # adam, trac seed 3
+    refused = tool("aggregate.py", hand_made_runs, "--seeds", "x", expect_rc=1)
+    assert "--seeds 'x': write seeds like 1-5 or 1,3,8" in refused.stderr
