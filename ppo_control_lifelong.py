@@ -510,13 +510,13 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         """summary.json (strict JSON), then a checkpoint if asked: a checkpoint that does not fit leaves the last one."""
         stats, buffer = self.stats, io.BytesIO()
         task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
-        self.write("summary.json", json.dumps(json.loads(json.dumps({
+        self.write("summary.json", json.dumps(json.loads(json.dumps({  # the round trip: null for NaN and inf
             "script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed,
             "updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed,
             "cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means,
-            "final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"], "sps": int(stats["global_step"] /
-            max(stats["wall_time_s"], 1e-9)), "code": self.code, "args": dataclasses.asdict(self.args)}),
-            parse_constant=lambda _: None), indent=2).encode())
+            "final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"],
+            "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)), "code": self.code,
+            "args": dataclasses.asdict(self.args)}), parse_constant=lambda _: None), indent=2).encode())
         if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
             torch.save({**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"],
