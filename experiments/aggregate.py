@@ -446,6 +446,17 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
                       f"{PAIRING_RULE}."])
 
 
+def common_seeds(by_value: dict) -> list:
+    """The seeds that every value of a swept parameter ({value: {seed: ...}}) has: the ones its values are judged on."""
+    return sorted(set.intersection(*(set(by_seed) for by_seed in by_value.values())))
+
+
+def best_value(by_value: dict, seeds) -> float:
+    """The value of {value: {seed: cumulative reward}} with the highest mean on `seeds` (ties: the smallest value)."""
+    means = {value: np.mean([by_seed[seed] for seed in seeds]) for value, by_seed in by_value.items()}
+    return max(sorted(means), key=means.get)
+
+
 def best_settings(runs: list, name: str) -> dict:
     """{env: (value, mean cumulative reward, seeds)}: for a method with a swept parameter (adamw's
     weight decay, l2init's lambda, adam_lr's learning rate), the value whose runs have the highest mean cumulative reward in
@@ -465,12 +476,11 @@ def best_settings(runs: list, name: str) -> dict:
         sys.exit(f"error: --best-setting {name!r}: no runs of {name}")
     best = {}
     for env, by_value in rewards.items():
-        seeds = sorted(set.intersection(*(set(by_seed) for by_seed in by_value.values())))
+        seeds = common_seeds(by_value)
         if not seeds:
             sys.exit(f"error: --best-setting {name!r}: no seed that every value of {env} has")
-        means = {value: float(np.mean([by_seed[seed] for seed in seeds])) for value, by_seed in by_value.items()}
-        value = max(sorted(means), key=means.get)
-        best[env] = (value, means[value], seeds)
+        value = best_value(by_value, seeds)
+        best[env] = (value, float(np.mean([by_value[value][seed] for seed in seeds])), seeds)
     return best
 
 

@@ -24,7 +24,18 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from aggregate import cell, compare, cumulative_reward, load_runs, markdown_table, note, ordered_envs, p_text  # noqa: E402
+from aggregate import (  # noqa: E402
+    best_value,
+    cell,
+    common_seeds,
+    compare,
+    cumulative_reward,
+    load_runs,
+    markdown_table,
+    note,
+    ordered_envs,
+    p_text,
+)
 from sweep import arg_defaults  # noqa: E402
 
 ADAM, FAMILY, TRAC = "adam", "adam_lr", "trac"
@@ -45,17 +56,6 @@ def sweep_of(runs: list) -> dict:
 
 def scores(by_seed: dict, scale: float) -> dict:
     return {seed: cumulative_reward(run.rows) / scale for seed, run in by_seed.items()}
-
-
-def common_seeds(by_lr: dict) -> list:
-    """The seeds every lr has: the ones the lrs are judged on."""
-    return sorted(set.intersection(*(set(by_seed) for by_seed in by_lr.values())))
-
-
-def best_lr(by_lr: dict, seeds) -> float:
-    """The lr with the highest mean on `seeds` (ties: the smaller lr)."""
-    means = {lr: np.mean([by_lr[lr][s] for s in seeds]) for lr in by_lr}
-    return max(sorted(means), key=means.get)
 
 
 def ranks(by_lr: dict, seeds) -> dict:
@@ -115,7 +115,7 @@ def leave_one_env_out_table(data: dict, envs: list, scale: float, decimals: int)
         mean_rank = {lr: float(np.mean([rank[env][lr] for env in others])) for lr in lrs}
         lr = min(lrs, key=lambda v: (mean_rank[v], v))
         seeds = common_seeds(adam[target])
-        own = best_lr(adam[target], seeds)
+        own = best_value(adam[target], seeds)
         picked = {s: adam[target][lr][s] for s in seeds}  # a pick rerun at more seeds is scored where the others are
         c = compare(picked, trac[target])
         paired = [trac[target][s] for s in seeds if s in trac[target]]
@@ -145,12 +145,12 @@ def seed_split_table(data: dict, envs: list, scale: float, decimals: int) -> str
         picks, picked, differences = {}, [], []
         for pick in itertools.combinations(seeds, PICK_SEEDS):
             score_seeds = [s for s in seeds if s not in pick]
-            lr = best_lr(adam, pick)
+            lr = best_value(adam, pick)
             picks[lr] = picks.get(lr, 0) + 1
             picked.append(np.mean([adam[lr][s] for s in score_seeds]))
             differences.append(np.mean([adam[lr][s] - trac[s] for s in score_seeds]))
         splits_seen.add((len(seeds), len(differences)))
-        own = best_lr(adam, seeds)
+        own = best_value(adam, seeds)
         in_sample = np.mean([adam[own][s] - trac[s] for s in seeds])
         rows.append([env, str(len(differences)), ", ".join(f"{lr_text(lr)}: {n}" for lr, n in sorted(picks.items(), reverse=True)),
                      f"{np.mean(picked):.{decimals}f} [{min(picked):.{decimals}f}, {max(picked):.{decimals}f}]",
