@@ -119,15 +119,16 @@ def parse_flags(flags: list) -> dict:
         if not flags[i].startswith("--"):
             raise ValueError(f"expected a --flag, got {flags[i]!r}")
         name, has_value, value = flags[i][2:].partition("=")
-        following = []
-        while not has_value and i + 1 + len(following) < len(flags) and not flags[i + 1 + len(following)].startswith("--"):
-            following.append(flags[i + 1 + len(following)])
+        end = i + 1  # past the values that follow the flag
+        while not has_value and end < len(flags) and not flags[end].startswith("--"):
+            end += 1
+        following = flags[i + 1:end]
         if following:
             value = following[0] if len(following) == 1 else following
         elif not has_value:
             name, value = (name[3:], False) if name.startswith("no-") else (name, True)
         values[name.replace("-", "_")] = value
-        i += 1 + len(following)
+        i = end
     return values
 
 
