@@ -45,10 +45,28 @@ GAME_SETS = {
     "atari9": ["LostLuggage", "VideoPinball", "BeamRider", "Asterix", "Enduro", "CrazyClimber", "MsPacman", "Koolaid"],
 }
 PREPROCESSING = {  # ale-py's AtariVectorEnv settings of each --preprocessing
-    "official": dict(img_height=210, img_width=160, grayscale=False, stack_num=1, frameskip=4, maxpool=False,
-                     noop_max=0, use_fire_reset=False, repeat_action_probability=0.25),
-    "deepmind": dict(img_height=84, img_width=84, grayscale=True, stack_num=4, frameskip=4, maxpool=True,
-                     noop_max=30, use_fire_reset=True, repeat_action_probability=0.0),
+    "official": dict(
+        img_height=210,
+        img_width=160,
+        grayscale=False,
+        stack_num=1,
+        frameskip=4,
+        maxpool=False,
+        noop_max=0,
+        use_fire_reset=False,
+        repeat_action_probability=0.25,
+    ),
+    "deepmind": dict(
+        img_height=84,
+        img_width=84,
+        grayscale=True,
+        stack_num=4,
+        frameskip=4,
+        maxpool=True,
+        noop_max=30,
+        use_fire_reset=True,
+        repeat_action_probability=0.0,
+    ),
 }
 OBS_SHAPES = {"official": (1, 210, 160, 3), "deepmind": (4, 84, 84)}  # what AtariVectorEnv returns: (stack, H, W[, 3])
 
@@ -73,19 +91,19 @@ class Args:
 
     # Lifelong schedule
     games: str = "atari6"
-    """the games in order: atari6, atari9, or a comma-separated list of ale-py games (Qbert,SpaceInvaders) with one action count"""
+    """the games in order: atari6, atari9, or ale-py games with one action count, comma-separated (Qbert,SpaceInvaders)"""
     num_tasks: int = 0
     """the number of tasks (pieces of the lifelong schedule); 0: one per game in --games"""
     steps_per_task: int = 4_000_000
     """environment steps per task (all envs together); a remainder smaller than one batch is not played"""
     preprocessing: Literal["official", "deepmind"] = "official"
-    """official: one 210x160 RGB frame, skip 4 without max-pool, sticky actions 0.25; deepmind: 84x84 gray x 4, max-pool, noop and fire resets"""
+    """official: one 210x160 RGB frame, skip 4, no max-pool, sticky 0.25; deepmind: 84x84 gray x 4, max-pool, resets"""
     max_episode_frames: int = 108_000
     """episodes are truncated after this many emulator frames (108000: 30 minutes of play, the ALE default)"""
     raw_pixels: bool = False
-    """feed the network raw 0-255 floats, as the official code (its initial policy and values are then far from neutral), instead of pixels / 255"""
+    """raw 0-255 floats into the network, as the official code, not pixels / 255 (the initial policy is far from neutral)"""
     reset_every_rollout: bool = False
-    """as the official code: every game restarts at each rollout, and a return is logged at a game over (or truncation) only, as the sum of the segments played since the last one, across rollouts and games"""
+    """as the official code: each game restarts at each rollout; a return is logged at a game over only (segments summed)"""
     env_threads: int = 0
     """worker threads of the ale-py vector environment; 0 means min(num_envs, CPU count)"""
 
@@ -141,7 +159,7 @@ class Args:
     checkpoint_every: int = 100
     """save a checkpoint (and summary.json) every N updates; 0: only when stopped early"""
     resume: Optional[str] = None
-    """continue the run in this run dir with its own flags (only --cuda, --track, the W&B names and --checkpoint-every may change)"""
+    """continue the run in this run dir with its own flags (only --cuda, --track, W&B names, --checkpoint-every may change)"""
 
 
 @functools.lru_cache  # validate_args and the run both need it: the ROMs are read once
@@ -181,11 +199,28 @@ def parse_betas(text: str) -> tuple:
 def validate_args(args: Args) -> None:
     """Refuse, in one line, flags that cannot make a run."""
     for rule, holds, names in (  # before the checks below, which divide by some of these
-        ("positive", lambda value: value > 0, ("num_envs", "num_steps", "num_minibatches", "update_epochs",
-                                               "steps_per_task", "max_episode_frames", "learning_rate", "adam_eps",
-                                               "trac_adam_eps", "trac_eps", "clip_coef")),
-        (">= 0", lambda value: value >= 0, ("num_tasks", "warmstart_steps", "checkpoint_every", "env_threads",
-                                            "ent_coef", "vf_coef", "max_grad_norm")),
+        (
+            "positive",
+            lambda value: value > 0,
+            (
+                "num_envs",
+                "num_steps",
+                "num_minibatches",
+                "update_epochs",
+                "steps_per_task",
+                "max_episode_frames",
+                "learning_rate",
+                "adam_eps",
+                "trac_adam_eps",
+                "trac_eps",
+                "clip_coef",
+            ),
+        ),
+        (
+            ">= 0",
+            lambda value: value >= 0,
+            ("num_tasks", "warmstart_steps", "checkpoint_every", "env_threads", "ent_coef", "vf_coef", "max_grad_norm"),
+        ),
         ("in [0, 1]", lambda value: 0 <= value <= 1, ("gamma", "gae_lambda")),
         (f"at most {2**31 - 1}", lambda value: value <= 2**31 - 1, ("max_episode_frames", "env_threads")),  # C ints
     ):
@@ -194,13 +229,17 @@ def validate_args(args: Args) -> None:
                 refuse(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
-        refuse(f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) "
-               f"is not divisible by --num-minibatches {args.num_minibatches}")
+        refuse(
+            f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) "
+            f"is not divisible by --num-minibatches {args.num_minibatches}"
+        )
     if args.steps_per_task < batch_size:
         refuse(f"--steps-per-task {args.steps_per_task} is smaller than one batch ({batch_size} steps)")
     if args.norm_adv and batch_size < 2:  # the std of one advantage is NaN: every update would be NaN
-        refuse(f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) is too small to "
-               "normalize advantages over: at least 2 steps, or --no-norm-adv")
+        refuse(
+            f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) is too small to "
+            "normalize advantages over: at least 2 steps, or --no-norm-adv"
+        )
     if args.warmstart_steps > 0 and args.optimizer != "trac":
         refuse("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
     if not parse_betas(args.trac_betas) or not all(0 <= beta < 1 for beta in parse_betas(args.trac_betas)):
@@ -218,16 +257,24 @@ def memory_needs(args: Args) -> dict:
     batch_size, num_tasks = args.num_envs * args.num_steps, args.num_tasks or len(resolve_games(args.games)[0])
     # An emulator holds about 2.2 MiB, the rollout uint8 observations, a minibatch's passes ~100 floats per input value.
     frame, minibatch_size = math.prod(OBS_SHAPES[args.preprocessing]), batch_size // args.num_minibatches
-    return {f"--num-envs {args.num_envs}": args.num_envs * 4 * 2**20,
-            f"--num-envs {args.num_envs} x --num-steps {args.num_steps}": (batch_size + minibatch_size * 400) * frame,
-            f"--num-tasks {num_tasks}": num_tasks * 2**10}  # a task's counters: 1 KiB
+    return {
+        f"--num-envs {args.num_envs}": args.num_envs * 4 * 2**20,
+        f"--num-envs {args.num_envs} x --num-steps {args.num_steps}": (batch_size + minibatch_size * 400) * frame,
+        f"--num-tasks {num_tasks}": num_tasks * 2**10,
+    }  # a task's counters: 1 KiB
 
 
 def make_envs(rom_id: str, args: Args, seed_rng: np.random.Generator):
     # SAME_STEP autoreset: a done step holds the next episode's first observation; env i stays in row i (batch_size 0)
-    envs = AtariVectorEnv(rom_id, args.num_envs, num_threads=args.env_threads, autoreset_mode=AutoresetMode.SAME_STEP,
-                          reward_clipping=False, max_num_frames_per_episode=args.max_episode_frames,
-                          **PREPROCESSING[args.preprocessing])
+    envs = AtariVectorEnv(
+        rom_id,
+        args.num_envs,
+        num_threads=args.env_threads,
+        autoreset_mode=AutoresetMode.SAME_STEP,
+        reward_clipping=False,
+        max_num_frames_per_episode=args.max_episode_frames,
+        **PREPROCESSING[args.preprocessing],
+    )
     # seeds from a checkpointed generator (the other scripts' way, from where the run is, would change the numbers)
     obs, _ = envs.reset(seed=seed_rng.integers(0, 2**31 - 1, size=args.num_envs))
     return envs, obs
@@ -301,8 +348,9 @@ class Agent(nn.Module):
             blocks.append(ConvSequence(channels, out_channels))
             channels = out_channels
             height, width = (height + 1) // 2, (width + 1) // 2  # the pool's padding keeps the edge rows
-        self.network = nn.Sequential(*blocks, nn.ReLU(), nn.Flatten(),
-                                     init_layer(nn.Linear(channels * height * width, 256)), nn.ReLU())
+        self.network = nn.Sequential(
+            *blocks, nn.ReLU(), nn.Flatten(), init_layer(nn.Linear(channels * height * width, 256)), nn.ReLU()
+        )
         self.actor = init_layer(nn.Linear(256, num_actions), gain=0.01)
         self.critic = init_layer(nn.Linear(256, 1), gain=1.0)
 
@@ -326,7 +374,6 @@ class Agent(nn.Module):
         return action, log_prob, entropy, self.critic(hidden).squeeze(1)
 
 
-
 def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
     """Adam, or TRAC from the weights as they are around a fresh Adam (the official code); at the end of a warm start
     with --no-warmstart-fresh-adam, TRAC around `warmed_up`, the Adam that warmed up."""
@@ -337,6 +384,7 @@ def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
         base = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=eps)
     return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps) if use_trac else base
 
+
 # ==================================================================================================
 # Run bookkeeping: run dir, metrics, checkpoint, resume, signals, summary, W&B. Byte-identical in the
 # three lifelong scripts (tests/test_bookkeeping.py checks it): a fork edits the algorithm, not this.
@@ -346,6 +394,11 @@ CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other f
 RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
 SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
 PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "trac-optimizer", "tyro")
+
+
+def strict_json(value, **dumps_args) -> str:
+    """JSON that every parser reads: NaN and inf become null (json.dumps writes them as bare words); the rest unchanged."""
+    return json.dumps(json.loads(json.dumps(value), parse_constant=lambda _: None), **dumps_args)
 
 
 def refuse(message: str) -> None:
@@ -381,8 +434,10 @@ def parse_cli():
                 refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; see --help)")
         metrics = os.path.join(run_dir, "metrics.jsonl")  # cut to the checkpoint's rows when the run starts
         if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
-            refuse(f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
-                   "were lost; start it over in a new --run-dir")
+            refuse(
+                f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
+                "were lost; start it over in a new --run-dir"
+            )
         if completed:  # never started over, nor touched: one line, exit code 0
             sys.exit(print(f"{run_dir} holds a completed run ({summary.get('updates')} updates): nothing to resume"))
     for name, value in dataclasses.asdict(args).items():
@@ -395,8 +450,10 @@ def parse_cli():
     if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
         memory = min(memory, torch.cuda.mem_get_info()[1])
     if sum(needs.values()) > memory:
-        refuse(f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
-               f"machine has {memory / 2**30:.1f} GiB")
+        refuse(
+            f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
+            f"machine has {memory / 2**30:.1f} GiB"
+        )
     return args, checkpoint
 
 
@@ -407,15 +464,19 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __init__(self, args, checkpoint, run_name: str, description: dict, total_updates: int):
         # description: the summary's fields that name the run (env_id, num_tasks, the task length)
         self.args, self.description, self.total_updates, self.state, self.wandb = args, description, total_updates, None, None
-        self.stats = checkpoint["stats"] if checkpoint else {"updates": 0, "global_step": 0, "cumulative_reward": 0.0,
-            "last_return": 0.0, "last_scale": None, "task_return_sum": [0.0] * description["num_tasks"],
-            "task_return_count": [0] * description["num_tasks"], "wall_time_s": 0.0}
+        fresh = {"updates": 0, "global_step": 0, "cumulative_reward": 0.0, "last_return": 0.0, "last_scale": None}
+        tasks = {"task_return_sum": [0.0] * description["num_tasks"], "task_return_count": [0] * description["num_tasks"]}
+        self.stats = checkpoint["stats"] if checkpoint else {**fresh, **tasks, "wall_time_s": 0.0}
         self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
-        git = shutil.which("git") and subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe",
-            "--always", "--dirty", "--abbrev=40", "--exclude=*"], capture_output=True, text=True).stdout.strip()  # which code
+        describe = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40"]
+        git = shutil.which("git") and subprocess.run(describe + ["--exclude=*"], capture_output=True, text=True).stdout.strip()
         installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in importlib.metadata.distributions()}
-        self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": not git.endswith("-dirty") if git else None,
-                     "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
+        self.code = {
+            "commit": git.removesuffix("-dirty") if git else None,
+            "clean": not git.endswith("-dirty") if git else None,
+            "python": sys.version.split()[0],
+            "packages": {name: installed.get(name) for name in PACKAGES},
+        }
         try:
             os.makedirs(args.run_dir or "runs", exist_ok=True)
             if args.run_dir is None:  # a dir of its own, even for two identical commands in one second
@@ -427,19 +488,28 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
                 refuse(f"{self.dir} already holds a run; continue it with --resume {self.dir} or pick another --run-dir")
             if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
                 import wandb  # a failed start (no login: W&B's own error) leaves no run behind
-                self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir,
-                                        name=os.path.basename(os.path.normpath(self.dir)), config=dataclasses.asdict(args),
-                                        resume="allow", id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
+
+                self.wandb = wandb.init(
+                    project=args.wandb_project_name,
+                    entity=args.wandb_entity,
+                    dir=self.dir,
+                    name=os.path.basename(os.path.normpath(self.dir)),
+                    config=dataclasses.asdict(args),
+                    resume="allow",
+                    id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id),
+                )
                 self.wandb_run_id = self.wandb.id
             with open(self.path["metrics.jsonl"], "ab") as f:
                 f.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
             self.save(checkpoint=False, completed=False)
-        except OSError as error:  # a run dir in use, a read-only or full disk, a path through a file
-            refuse(f"{args.run_dir} is in use by another process" if isinstance(error, BlockingIOError) else
-                   f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
-        if args.resume:
-            print(f"notice: resuming {self.dir} after update {self.checkpointed}" if checkpoint else
-                  f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
+        except BlockingIOError:  # the lock: another process runs in this dir
+            refuse(f"{args.run_dir} is in use by another process")
+        except OSError as error:  # a read-only or full disk, a path through a file
+            refuse(f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
+        if args.resume and checkpoint:
+            print(f"notice: resuming {self.dir} after update {self.checkpointed}", file=sys.stderr)
+        elif args.resume:
+            print(f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
         self.next_update, self.exit_code, self.stop_requested = self.stats["updates"] + 1, 0, 0
         print(f"{SCRIPT}: updates {self.next_update}-{total_updates}, outputs in {self.dir}", flush=True)
         self.started, self.wall_time_before, self.clock, self.last_print = time.time(), self.stats["wall_time_s"], None, 0
@@ -468,17 +538,27 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         stats["wall_time_s"] = self.wall_time_before + now - self.started
         self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
         sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
-        row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task,
-               "episode_return": stats["last_return"] if episode_returns else None, "episodes": len(episode_returns),
-               "scale": scale, "sps": sps, **fields}
-        self.write("metrics.jsonl", (json.dumps(json.loads(json.dumps(row), parse_constant=lambda _: None)) + "\n").encode())
-        self.stats = stats  # so the summary counts the rows written, and they parse as strict JSON (null for NaN, inf)
+        row = {
+            "update": stats["updates"],
+            "global_step": stats["global_step"],
+            "task": task,
+            "episode_return": stats["last_return"] if episode_returns else None,
+            "episodes": len(episode_returns),
+            "scale": scale,
+            "sps": sps,
+            **fields,
+        }
+        self.write("metrics.jsonl", (strict_json(row) + "\n").encode())
+        self.stats = stats  # once the row is written: the summary counts the rows written
         if self.wandb is not None:
             self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
         if now - self.last_print >= 10 or stats["updates"] == self.total_updates:
-            print(f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
-                  f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
-                  f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}", flush=True)
+            print(
+                f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
+                f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
+                f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}",
+                flush=True,
+            )
             self.last_print = now
         every = self.args.checkpoint_every  # periodic checkpoints; leaving the block saves the last one
         if every and stats["updates"] % every == 0 and stats["updates"] < self.total_updates and not self.stop_requested:
@@ -488,25 +568,47 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         """summary.json (strict JSON), then a checkpoint if asked: a checkpoint that does not fit leaves the last one."""
         stats, buffer = self.stats, io.BytesIO()
         task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
-        self.write("summary.json", json.dumps(json.loads(json.dumps({  # the round trip: null for NaN and inf
-            "script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed,
-            "updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed,
-            "cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means,
-            "final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"],
-            "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)), "code": self.code,
-            "args": dataclasses.asdict(self.args)}), parse_constant=lambda _: None), indent=2).encode())
+        summary = {
+            "script": SCRIPT,
+            **self.description,
+            "optimizer": self.args.optimizer,
+            "seed": self.args.seed,
+            "updates": stats["updates"],
+            "total_timesteps": stats["global_step"],
+            "completed": completed,
+            "cumulative_reward": stats["cumulative_reward"],
+            "task_mean_return": task_means,
+            "final_scale": stats["last_scale"],
+            "wall_time_s": stats["wall_time_s"],
+            "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)),
+            "code": self.code,
+            "args": dataclasses.asdict(self.args),
+        }
+        self.write("summary.json", strict_json(summary, indent=2).encode())
         if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
-            torch.save({**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"],
-                        "stats": stats, "args": dataclasses.asdict(self.args), "wandb_run_id": self.wandb_run_id,
-                        "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"]),
-                        "rng": {"torch": torch.get_rng_state(), "cuda": cuda}}, buffer)
+            torch.save(
+                {
+                    **self.state(),
+                    "script": SCRIPT,
+                    "format": CHECKPOINT_FORMAT,
+                    "update": stats["updates"],
+                    "stats": stats,
+                    "args": dataclasses.asdict(self.args),
+                    "wandb_run_id": self.wandb_run_id,
+                    "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"]),
+                    "rng": {"torch": torch.get_rng_state(), "cuda": cuda},
+                },
+                buffer,
+            )
             self.write("checkpoint.pt", buffer.getvalue())
             self.checkpointed = stats["updates"]
 
     def write(self, name: str, data: bytes) -> None:
         """A run file written whole (metrics.jsonl: appended to; the others: via a .tmp), or left as it was and an OSError."""
-        path, size = (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        path, size = (
+            (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        )
         try:
             with open(path, "ab" if size else "wb") as f:  # "wb": a .tmp file, or an empty metrics.jsonl
                 f.write(data)
@@ -519,8 +621,9 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __exit__(self, error_type, error, traceback):
         """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
         completed = error_type is None and self.stats["updates"] == self.total_updates
+        checkpoint = error_type is None and self.state is not None and (self.args.checkpoint_every or not completed)
         try:
-            self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed), completed)
+            self.save(checkpoint, completed)
         except OSError as save_error:  # the summary is written first: it fits a disk that the checkpoint fills
             completed, error_type, error = False, error_type or OSError, error or save_error
         if self.wandb is not None:
@@ -531,13 +634,20 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         if error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
             return False  # a crash keeps its traceback
         stopped = error_type in (None, KeyboardInterrupt)  # by a signal: exit 128 + its number (130 Ctrl-C, 143 TERM)
-        self.exit_code = 128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
-        what = (f"interrupted after update {self.stats['updates']}" if error_type is None else
-                f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}")
+        self.exit_code = (
+            128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
+        )
+        what = f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}"
+        if error_type is None:
+            what = f"interrupted after update {self.stats['updates']}"
         saved = f"the checkpoint of update {self.checkpointed}" if self.checkpointed else "no checkpoint yet"
-        print(f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume "
-              f"{self.dir}", file=sys.stderr)
+        print(
+            f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume {self.dir}",
+            file=sys.stderr,
+        )
         return True
+
+
 # End of the run bookkeeping. =====================================================================
 
 
@@ -560,8 +670,12 @@ if __name__ == "__main__":
 
     games_label = args.games if args.games in GAME_SETS else "-".join(name for name, _ in games)
     run_name = f"{games_label}__{args.exp_name}__{args.optimizer}__{args.seed}__{int(time.time())}"
-    description = {"env_id": [name for name, _ in games], "num_tasks": num_tasks, "updates_per_task": updates_per_task,
-                   "steps_per_task": args.steps_per_task}
+    description = {
+        "env_id": [name for name, _ in games],
+        "num_tasks": num_tasks,
+        "updates_per_task": updates_per_task,
+        "steps_per_task": args.steps_per_task,
+    }
     with Run(args, checkpoint, run_name, description, total_updates) as run:
         agent = Agent(obs_shape, num_actions, args.raw_pixels).to(device)
         trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
@@ -583,9 +697,13 @@ if __name__ == "__main__":
         advantages_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
 
         def checkpoint_state():
-            return {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "trac_active": trac_active,
-                    "env_seeds": env_seed_rng.bit_generator.state,
-                    "reward_normalizer": normalizer.state() if normalizer is not None else None}
+            return {
+                "agent": agent.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "trac_active": trac_active,
+                "env_seeds": env_seed_rng.bit_generator.state,
+                "reward_normalizer": normalizer.state() if normalizer is not None else None,
+            }
 
         envs, normalizer, current_task = None, None, None
         for update in range(run.next_update, total_updates + 1):
@@ -658,7 +776,7 @@ if __name__ == "__main__":
             for epoch in range(args.update_epochs):
                 permutation = torch.randperm(batch_size, device=device)
                 for start in range(0, batch_size, minibatch_size):
-                    mb = permutation[start:start + minibatch_size]
+                    mb = permutation[start : start + minibatch_size]
                     _, new_logprob, entropy, new_value = agent.get_action_and_value(b_obs[mb], b_actions[mb])
                     log_ratio = new_logprob - b_logprobs[mb]
                     ratio = log_ratio.exp()
@@ -683,8 +801,13 @@ if __name__ == "__main__":
                     if args.max_grad_norm > 0:
                         nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                     optimizer.step()
-                    logged = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss,
-                              "approx_kl": approx_kl, "clipfrac": clipfrac}  # add an entry here to log another
+                    logged = {
+                        "policy_loss": pg_loss,
+                        "value_loss": v_loss,
+                        "entropy": entropy_loss,
+                        "approx_kl": approx_kl,
+                        "clipfrac": clipfrac,
+                    }  # add an entry here to log another
                     logged_sums = logged_sums + torch.stack(list(logged.values())).detach()  # no host sync
             num_minibatches = args.update_epochs * args.num_minibatches
             logged_means = dict(zip(logged, (logged_sums / num_minibatches).tolist()))  # waits for the update
@@ -693,13 +816,19 @@ if __name__ == "__main__":
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
             # log: one metrics.jsonl row (add a field here to log it)
-            fields = {"game": game, **logged_means,
-                      "learning_rate": optimizer.param_groups[0]["lr"],
-                      "raw_reward_mean": raw_reward_sum / batch_size, "learned_reward_mean": float(rewards_buf.mean()),
-                      "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
-                      "scale_clips": optimizer.clipped_steps - clips_before if trac_active else None, "env_time_s": env_time,
-                      "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
-                      "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None}
+            fields = {
+                "game": game,
+                **logged_means,
+                "learning_rate": optimizer.param_groups[0]["lr"],
+                "raw_reward_mean": raw_reward_sum / batch_size,
+                "learned_reward_mean": float(rewards_buf.mean()),
+                "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
+                "scale_clips": optimizer.clipped_steps - clips_before if trac_active else None,
+                "env_time_s": env_time,
+                "inference_time_s": rollout_time - env_time,
+                "update_time_s": update_time,
+                "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None,
+            }
             scale = float(optimizer.scale) if trac_active else None
             run.log_update(task, batch_size, finished_returns, scale, fields, checkpoint_state, label=f"{game} ")
             if run.stop_requested:

@@ -133,7 +133,7 @@ class Args:
     checkpoint_every: int = 100
     """save a checkpoint (and summary.json) every N updates; 0: only when stopped early"""
     resume: Optional[str] = None
-    """continue the run in this run dir with its own flags (only --cuda, --track, the W&B names and --checkpoint-every may change)"""
+    """continue the run in this run dir with its own flags (only --cuda, --track, W&B names, --checkpoint-every may change)"""
 
 
 ENV_IDS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
@@ -147,11 +147,27 @@ def validate_args(args: Args) -> None:
     if args.env_id not in ENV_IDS:
         refuse(f"unknown --env-id {args.env_id!r}; choose one of {', '.join(ENV_IDS)}")
     for rule, holds, names in (  # before the checks below, which divide by some of these
-        ("at least 1", lambda value: value >= 1, ("num_tasks", "updates_per_task", "num_envs", "max_episode_steps",
-                                                  "minibatch_size", "update_epochs")),
-        ("non-negative", lambda value: value >= 0, ("num_steps", "checkpoint_every", "warmstart_updates", "ent_coef",
-                                                    "vf_coef", "max_grad_norm", "shift_scale", "l2_init_coef",
-                                                    "weight_decay", "learning_rate")),
+        (
+            "at least 1",
+            lambda value: value >= 1,
+            ("num_tasks", "updates_per_task", "num_envs", "max_episode_steps", "minibatch_size", "update_epochs"),
+        ),
+        (
+            "non-negative",
+            lambda value: value >= 0,
+            (
+                "num_steps",
+                "checkpoint_every",
+                "warmstart_updates",
+                "ent_coef",
+                "vf_coef",
+                "max_grad_norm",
+                "shift_scale",
+                "l2_init_coef",
+                "weight_decay",
+                "learning_rate",
+            ),
+        ),
         ("positive", lambda value: value > 0, ("adam_eps", "clip_coef", "reward_scale", "trac_eps")),
     ):
         for name in names:
@@ -170,8 +186,10 @@ def validate_args(args: Args) -> None:
         if getattr(args, name) != getattr(Args, name) and not uses_trac:
             refuse(f"--{name.replace('_', '-')} needs --optimizer trac or trac-official, got {args.optimizer}")
     if args.warmstart_updates > 0 and args.optimizer == "trac-official":
-        refuse("--warmstart-updates cannot go with --optimizer trac-official: the authors' TRAC is an Adam subclass "
-               "built from the parameters, and cannot wrap the Adam that warmed up")
+        refuse(
+            "--warmstart-updates cannot go with --optimizer trac-official: the authors' TRAC is an Adam subclass "
+            "built from the parameters, and cannot wrap the Adam that warmed up"
+        )
     if args.warmstart_updates > 0 and args.optimizer != "trac":
         refuse("--warmstart-updates needs --optimizer trac (it is Adam first, then TRAC)")
     if args.mechanic_store_delta and args.optimizer != "mechanic":  # flags that would do nothing
@@ -190,10 +208,14 @@ def memory_needs(args: Args) -> dict:
     """{the flags behind a size: about the bytes it needs}, for a refusal before a run that cannot fit."""
     # A LunarLander env holds ~100 KiB (CartPole, Acrobot 3-4), a rollout row of one env ~100 bytes, kept a few times
     # over by the update, a task's offsets and counters 1 KiB.
-    horizon, horizon_flag = (args.num_steps, "--num-steps") if args.num_steps else (args.max_episode_steps, "--max-episode-steps")
-    return {f"--num-envs {args.num_envs}": args.num_envs * 200 * 2**10,
-            f"--num-envs {args.num_envs} x {horizon_flag} {horizon}": args.num_envs * horizon * 1000,
-            f"--num-tasks {args.num_tasks}": args.num_tasks * 2**10}
+    horizon, horizon_flag = (
+        (args.num_steps, "--num-steps") if args.num_steps else (args.max_episode_steps, "--max-episode-steps")
+    )
+    return {
+        f"--num-envs {args.num_envs}": args.num_envs * 200 * 2**10,
+        f"--num-envs {args.num_envs} x {horizon_flag} {horizon}": args.num_envs * horizon * 1000,
+        f"--num-tasks {args.num_tasks}": args.num_tasks * 2**10,
+    }
 
 
 def parse_betas(text: str) -> tuple:
@@ -266,18 +288,22 @@ class Agent(nn.Module):
 
 
 def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
-    """The optimizer of the agent's trainable parameters: Adam (AdamW with weight decay), Mechanic or the authors' TRAC around it, or
-    with use_trac our TRAC around it; at the end of a warm start, our TRAC around `warmed_up`, the Adam that warmed up."""
+    """The optimizer of the agent's trainable parameters: Adam (AdamW with weight decay), Mechanic or the authors' TRAC
+    around it, or with use_trac our TRAC around it; at the end of a warm start, our TRAC around `warmed_up`, the Adam that
+    warmed up."""
     if warmed_up is not None:
         return TRAC(warmed_up, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
     # fused: torch's CPU default made Adam's step dearer than the passes (CartPole: 1.9 ms, foreach 1.4, fused 0.5)
     adam_class = torch.optim.AdamW if args.weight_decay > 0 else torch.optim.Adam
     if args.optimizer == "mechanic":  # with its authors' defaults
         from mechanic_pytorch import mechanize
+
         adam_class = mechanize(adam_class, store_delta=args.mechanic_store_delta)
     if args.optimizer == "trac-official":
         adam_class = official_trac(adam_class, parse_betas(args.trac_betas), args.trac_eps)
-    base = adam_class(agent.trainable_parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=args.weight_decay, fused=True)
+    base = adam_class(
+        agent.trainable_parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=args.weight_decay, fused=True
+    )
     return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps) if use_trac else base
 
 
@@ -370,6 +396,11 @@ SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity
 PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "trac-optimizer", "tyro")
 
 
+def strict_json(value, **dumps_args) -> str:
+    """JSON that every parser reads: NaN and inf become null (json.dumps writes them as bare words); the rest unchanged."""
+    return json.dumps(json.loads(json.dumps(value), parse_constant=lambda _: None), **dumps_args)
+
+
 def refuse(message: str) -> None:
     """Stop before any work starts: one line on stderr, exit code 2."""
     print(f"error: {message}", file=sys.stderr)
@@ -403,8 +434,10 @@ def parse_cli():
                 refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; see --help)")
         metrics = os.path.join(run_dir, "metrics.jsonl")  # cut to the checkpoint's rows when the run starts
         if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
-            refuse(f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
-                   "were lost; start it over in a new --run-dir")
+            refuse(
+                f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
+                "were lost; start it over in a new --run-dir"
+            )
         if completed:  # never started over, nor touched: one line, exit code 0
             sys.exit(print(f"{run_dir} holds a completed run ({summary.get('updates')} updates): nothing to resume"))
     for name, value in dataclasses.asdict(args).items():
@@ -417,8 +450,10 @@ def parse_cli():
     if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
         memory = min(memory, torch.cuda.mem_get_info()[1])
     if sum(needs.values()) > memory:
-        refuse(f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
-               f"machine has {memory / 2**30:.1f} GiB")
+        refuse(
+            f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
+            f"machine has {memory / 2**30:.1f} GiB"
+        )
     return args, checkpoint
 
 
@@ -429,15 +464,19 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __init__(self, args, checkpoint, run_name: str, description: dict, total_updates: int):
         # description: the summary's fields that name the run (env_id, num_tasks, the task length)
         self.args, self.description, self.total_updates, self.state, self.wandb = args, description, total_updates, None, None
-        self.stats = checkpoint["stats"] if checkpoint else {"updates": 0, "global_step": 0, "cumulative_reward": 0.0,
-            "last_return": 0.0, "last_scale": None, "task_return_sum": [0.0] * description["num_tasks"],
-            "task_return_count": [0] * description["num_tasks"], "wall_time_s": 0.0}
+        fresh = {"updates": 0, "global_step": 0, "cumulative_reward": 0.0, "last_return": 0.0, "last_scale": None}
+        tasks = {"task_return_sum": [0.0] * description["num_tasks"], "task_return_count": [0] * description["num_tasks"]}
+        self.stats = checkpoint["stats"] if checkpoint else {**fresh, **tasks, "wall_time_s": 0.0}
         self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
-        git = shutil.which("git") and subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe",
-            "--always", "--dirty", "--abbrev=40", "--exclude=*"], capture_output=True, text=True).stdout.strip()  # which code
+        describe = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40"]
+        git = shutil.which("git") and subprocess.run(describe + ["--exclude=*"], capture_output=True, text=True).stdout.strip()
         installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in importlib.metadata.distributions()}
-        self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": not git.endswith("-dirty") if git else None,
-                     "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
+        self.code = {
+            "commit": git.removesuffix("-dirty") if git else None,
+            "clean": not git.endswith("-dirty") if git else None,
+            "python": sys.version.split()[0],
+            "packages": {name: installed.get(name) for name in PACKAGES},
+        }
         try:
             os.makedirs(args.run_dir or "runs", exist_ok=True)
             if args.run_dir is None:  # a dir of its own, even for two identical commands in one second
@@ -449,19 +488,28 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
                 refuse(f"{self.dir} already holds a run; continue it with --resume {self.dir} or pick another --run-dir")
             if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
                 import wandb  # a failed start (no login: W&B's own error) leaves no run behind
-                self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir,
-                                        name=os.path.basename(os.path.normpath(self.dir)), config=dataclasses.asdict(args),
-                                        resume="allow", id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
+
+                self.wandb = wandb.init(
+                    project=args.wandb_project_name,
+                    entity=args.wandb_entity,
+                    dir=self.dir,
+                    name=os.path.basename(os.path.normpath(self.dir)),
+                    config=dataclasses.asdict(args),
+                    resume="allow",
+                    id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id),
+                )
                 self.wandb_run_id = self.wandb.id
             with open(self.path["metrics.jsonl"], "ab") as f:
                 f.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
             self.save(checkpoint=False, completed=False)
-        except OSError as error:  # a run dir in use, a read-only or full disk, a path through a file
-            refuse(f"{args.run_dir} is in use by another process" if isinstance(error, BlockingIOError) else
-                   f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
-        if args.resume:
-            print(f"notice: resuming {self.dir} after update {self.checkpointed}" if checkpoint else
-                  f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
+        except BlockingIOError:  # the lock: another process runs in this dir
+            refuse(f"{args.run_dir} is in use by another process")
+        except OSError as error:  # a read-only or full disk, a path through a file
+            refuse(f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
+        if args.resume and checkpoint:
+            print(f"notice: resuming {self.dir} after update {self.checkpointed}", file=sys.stderr)
+        elif args.resume:
+            print(f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
         self.next_update, self.exit_code, self.stop_requested = self.stats["updates"] + 1, 0, 0
         print(f"{SCRIPT}: updates {self.next_update}-{total_updates}, outputs in {self.dir}", flush=True)
         self.started, self.wall_time_before, self.clock, self.last_print = time.time(), self.stats["wall_time_s"], None, 0
@@ -490,17 +538,27 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         stats["wall_time_s"] = self.wall_time_before + now - self.started
         self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
         sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
-        row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task,
-               "episode_return": stats["last_return"] if episode_returns else None, "episodes": len(episode_returns),
-               "scale": scale, "sps": sps, **fields}
-        self.write("metrics.jsonl", (json.dumps(json.loads(json.dumps(row), parse_constant=lambda _: None)) + "\n").encode())
-        self.stats = stats  # so the summary counts the rows written, and they parse as strict JSON (null for NaN, inf)
+        row = {
+            "update": stats["updates"],
+            "global_step": stats["global_step"],
+            "task": task,
+            "episode_return": stats["last_return"] if episode_returns else None,
+            "episodes": len(episode_returns),
+            "scale": scale,
+            "sps": sps,
+            **fields,
+        }
+        self.write("metrics.jsonl", (strict_json(row) + "\n").encode())
+        self.stats = stats  # once the row is written: the summary counts the rows written
         if self.wandb is not None:
             self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
         if now - self.last_print >= 10 or stats["updates"] == self.total_updates:
-            print(f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
-                  f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
-                  f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}", flush=True)
+            print(
+                f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
+                f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
+                f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}",
+                flush=True,
+            )
             self.last_print = now
         every = self.args.checkpoint_every  # periodic checkpoints; leaving the block saves the last one
         if every and stats["updates"] % every == 0 and stats["updates"] < self.total_updates and not self.stop_requested:
@@ -510,25 +568,47 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         """summary.json (strict JSON), then a checkpoint if asked: a checkpoint that does not fit leaves the last one."""
         stats, buffer = self.stats, io.BytesIO()
         task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
-        self.write("summary.json", json.dumps(json.loads(json.dumps({  # the round trip: null for NaN and inf
-            "script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed,
-            "updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed,
-            "cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means,
-            "final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"],
-            "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)), "code": self.code,
-            "args": dataclasses.asdict(self.args)}), parse_constant=lambda _: None), indent=2).encode())
+        summary = {
+            "script": SCRIPT,
+            **self.description,
+            "optimizer": self.args.optimizer,
+            "seed": self.args.seed,
+            "updates": stats["updates"],
+            "total_timesteps": stats["global_step"],
+            "completed": completed,
+            "cumulative_reward": stats["cumulative_reward"],
+            "task_mean_return": task_means,
+            "final_scale": stats["last_scale"],
+            "wall_time_s": stats["wall_time_s"],
+            "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)),
+            "code": self.code,
+            "args": dataclasses.asdict(self.args),
+        }
+        self.write("summary.json", strict_json(summary, indent=2).encode())
         if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
-            torch.save({**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"],
-                        "stats": stats, "args": dataclasses.asdict(self.args), "wandb_run_id": self.wandb_run_id,
-                        "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"]),
-                        "rng": {"torch": torch.get_rng_state(), "cuda": cuda}}, buffer)
+            torch.save(
+                {
+                    **self.state(),
+                    "script": SCRIPT,
+                    "format": CHECKPOINT_FORMAT,
+                    "update": stats["updates"],
+                    "stats": stats,
+                    "args": dataclasses.asdict(self.args),
+                    "wandb_run_id": self.wandb_run_id,
+                    "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"]),
+                    "rng": {"torch": torch.get_rng_state(), "cuda": cuda},
+                },
+                buffer,
+            )
             self.write("checkpoint.pt", buffer.getvalue())
             self.checkpointed = stats["updates"]
 
     def write(self, name: str, data: bytes) -> None:
         """A run file written whole (metrics.jsonl: appended to; the others: via a .tmp), or left as it was and an OSError."""
-        path, size = (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        path, size = (
+            (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        )
         try:
             with open(path, "ab" if size else "wb") as f:  # "wb": a .tmp file, or an empty metrics.jsonl
                 f.write(data)
@@ -541,8 +621,9 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __exit__(self, error_type, error, traceback):
         """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
         completed = error_type is None and self.stats["updates"] == self.total_updates
+        checkpoint = error_type is None and self.state is not None and (self.args.checkpoint_every or not completed)
         try:
-            self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed), completed)
+            self.save(checkpoint, completed)
         except OSError as save_error:  # the summary is written first: it fits a disk that the checkpoint fills
             completed, error_type, error = False, error_type or OSError, error or save_error
         if self.wandb is not None:
@@ -553,13 +634,20 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         if error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
             return False  # a crash keeps its traceback
         stopped = error_type in (None, KeyboardInterrupt)  # by a signal: exit 128 + its number (130 Ctrl-C, 143 TERM)
-        self.exit_code = 128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
-        what = (f"interrupted after update {self.stats['updates']}" if error_type is None else
-                f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}")
+        self.exit_code = (
+            128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
+        )
+        what = f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}"
+        if error_type is None:
+            what = f"interrupted after update {self.stats['updates']}"
         saved = f"the checkpoint of update {self.checkpointed}" if self.checkpointed else "no checkpoint yet"
-        print(f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume "
-              f"{self.dir}", file=sys.stderr)
+        print(
+            f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume {self.dir}",
+            file=sys.stderr,
+        )
         return True
+
+
 # End of the run bookkeeping. =====================================================================
 
 
@@ -577,12 +665,18 @@ if __name__ == "__main__":
 
     total_updates = args.num_tasks * args.updates_per_task
     run_name = f"{args.env_id}__{args.exp_name}__{args.optimizer}__{args.seed}__{int(time.time())}"
-    description = {"env_id": args.env_id, "num_tasks": args.num_tasks, "updates_per_task": args.updates_per_task,
-                   "steps_per_task": None}  # episode-based updates: no fixed step count
+    description = {
+        "env_id": args.env_id,
+        "num_tasks": args.num_tasks,
+        "updates_per_task": args.updates_per_task,
+        "steps_per_task": None,
+    }  # episode-based updates: no fixed step count
     with Run(args, checkpoint, run_name, description, total_updates) as run:
         # env setup: plain envs stepped one by one (in episode mode an env idles once its episode is over)
-        envs = [gym.wrappers.RecordEpisodeStatistics(gym.make(args.env_id, max_episode_steps=args.max_episode_steps))
-                for _ in range(args.num_envs)]
+        envs = [
+            gym.wrappers.RecordEpisodeStatistics(gym.make(args.env_id, max_episode_steps=args.max_episode_steps))
+            for _ in range(args.num_envs)
+        ]
         obs_dim, num_actions = envs[0].observation_space.shape[0], envs[0].action_space.n
         obs_offsets, gravities = draw_task_shifts(args, obs_dim)
 
@@ -601,8 +695,12 @@ if __name__ == "__main__":
             run.restore_rng(checkpoint)
 
         def checkpoint_state():
-            return {"agent": agent.state_dict(), "optimizer": optimizer_state(optimizer), "trac_active": trac_active,
-                    "l2_init_reference": l2_init_reference}
+            return {
+                "agent": agent.state_dict(),
+                "optimizer": optimizer_state(optimizer),
+                "trac_active": trac_active,
+                "l2_init_reference": l2_init_reference,
+            }
 
         # rollout storage, (time, env) first; in episode mode rows past an env's episode are stale (`valid` drops them)
         horizon = args.num_steps or args.max_episode_steps
@@ -618,8 +716,11 @@ if __name__ == "__main__":
             task = (update - 1) // args.updates_per_task
             task_starts = (update - 1) % args.updates_per_task == 0
             if task_starts and task > 0 and (args.reset_on_shift or args.plasticity_injection):
-                agent = (Agent(obs_dim, num_actions, args) if args.reset_on_shift else
-                         agent.inject_plasticity(obs_dim, num_actions, args)).to(device)
+                agent = (
+                    Agent(obs_dim, num_actions, args)
+                    if args.reset_on_shift
+                    else agent.inject_plasticity(obs_dim, num_actions, args)
+                ).to(device)
                 optimizer = make_optimizer(agent, args, trac_active)
                 l2_init_reference = [p.detach().clone() for p in agent.trainable_parameters()]
             if args.optimizer == "trac" and not trac_active and update > args.warmstart_updates:
@@ -670,8 +771,11 @@ if __name__ == "__main__":
                 values, next_values = agent.value(obs).squeeze(-1), agent.value(next_obs).squeeze(-1)
                 rewards = rewards * args.reward_scale
                 advantages = compute_gae(rewards, values, next_values, terminated, dones, args.gamma, args.gae_lambda)
-                returns = (discounted_reward_to_go(rewards, next_values, terminated, dones, args.gamma)
-                           if args.value_target == "reward-to-go" else advantages + values)
+                returns = (
+                    discounted_reward_to_go(rewards, next_values, terminated, dones, args.gamma)
+                    if args.value_target == "reward-to-go"
+                    else advantages + values
+                )
             valid = torch.from_numpy(np.arange(num_rows)[:, None] < lengths[None, :]).to(device)
             b_obs, b_actions, b_logprobs = obs[valid], actions[valid], logprobs[valid]
             b_advantages, b_returns, b_values = advantages[valid], returns[valid], values[valid]
@@ -709,15 +813,22 @@ if __name__ == "__main__":
                     entropy_loss = entropy.mean()
                     loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
                     if args.l2_init_coef > 0:  # L2-init: pulled towards the weights the optimizer was built at
-                        loss = loss + args.l2_init_coef * sum(((p - p0) ** 2).sum() for p, p0 in zip(trainable, l2_init_reference))
+                        loss = loss + args.l2_init_coef * sum(
+                            ((p - p0) ** 2).sum() for p, p0 in zip(trainable, l2_init_reference)
+                        )
 
                     optimizer.zero_grad()
                     loss.backward()
                     if args.max_grad_norm > 0:
                         nn.utils.clip_grad_norm_(trainable, args.max_grad_norm)
                     optimizer.step()
-                    logged = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss,
-                              "approx_kl": approx_kl, "clipfrac": clipfrac}  # add an entry here to log another
+                    logged = {
+                        "policy_loss": pg_loss,
+                        "value_loss": v_loss,
+                        "entropy": entropy_loss,
+                        "approx_kl": approx_kl,
+                        "clipfrac": clipfrac,
+                    }  # add an entry here to log another
                     logged_sums = logged_sums + torch.stack(list(logged.values())).detach()  # no host sync
                     num_minibatches += 1
             logged_means = dict(zip(logged, (logged_sums / num_minibatches).tolist()))  # one host sync
@@ -725,8 +836,12 @@ if __name__ == "__main__":
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
             # log: one metrics.jsonl row (add a field here to log it)
-            fields = {"batch_size": batch_size, **logged_means, "learning_rate": optimizer.param_groups[0]["lr"],
-                      "nonfinite_steps": optimizer.nonfinite_steps if isinstance(optimizer, TRAC) else None}
+            fields = {
+                "batch_size": batch_size,
+                **logged_means,
+                "learning_rate": optimizer.param_groups[0]["lr"],
+                "nonfinite_steps": optimizer.nonfinite_steps if isinstance(optimizer, TRAC) else None,
+            }
             scale, clips = scale_and_clips(optimizer)  # TRAC's S, Mechanic's sum of s; None for plain Adam
             fields["scale_clips"] = None if clips is None else clips - (clips_before or 0)
             if task_starts and args.shift == "observation":

@@ -42,8 +42,24 @@ with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()), conte
     warnings.simplefilter("ignore")
     from procgen import ProcgenEnv
 
-PROCGEN_GAMES = ("bigfish", "bossfight", "caveflyer", "chaser", "climber", "coinrun", "dodgeball", "fruitbot",
-                 "heist", "jumper", "leaper", "maze", "miner", "ninja", "plunder", "starpilot")
+PROCGEN_GAMES = (
+    "bigfish",
+    "bossfight",
+    "caveflyer",
+    "chaser",
+    "climber",
+    "coinrun",
+    "dodgeball",
+    "fruitbot",
+    "heist",
+    "jumper",
+    "leaper",
+    "maze",
+    "miner",
+    "ninja",
+    "plunder",
+    "starpilot",
+)
 MAX_LEVEL = 2**31 - 1  # procgen's level seeds are C ints
 FRAME_SHAPE, NUM_ACTIONS = (64, 64, 3), 15  # the same in every game (15 joystick and button combinations)
 
@@ -112,7 +128,7 @@ class Args:
     reward_processing: Literal["normalize", "raw"] = "normalize"
     """the rewards PPO learns from: normalize (the official VecNormalize(ob=False), fresh at each level) or raw"""
     normalizer_reset_every_rollout: bool = False
-    """as the official code: the normalizer's running returns are zeroed at each rollout (its env.reset()), not only at episode ends"""
+    """as the official code: the normalizer's running returns are zeroed at each rollout (env.reset()), not at episode ends"""
     clip_coef: float = 0.2
     """PPO's ratio clip (also the value clip with --clip-vloss)"""
     clip_vloss: bool = True
@@ -132,7 +148,7 @@ class Args:
     checkpoint_every: int = 100
     """save a checkpoint (and summary.json) every N updates; 0: only when stopped early"""
     resume: Optional[str] = None
-    """continue the run in this run dir with its own flags (only --cuda, --track, the W&B names and --checkpoint-every may change)"""
+    """continue the run in this run dir with its own flags (only --cuda, --track, W&B names, --checkpoint-every may change)"""
 
 
 def parse_betas(text: str) -> tuple:
@@ -148,11 +164,28 @@ def validate_args(args: Args) -> None:
     if args.env_id not in PROCGEN_GAMES:
         refuse(f"unknown Procgen game {args.env_id!r}; choose one of {', '.join(PROCGEN_GAMES)}")
     for rule, holds, names in (  # before the checks below, which divide by some of these
-        ("positive", lambda value: value > 0, ("num_tasks", "steps_per_task", "num_envs", "num_steps",
-                                               "num_minibatches", "update_epochs", "learning_rate", "adam_eps",
-                                               "trac_adam_eps", "trac_eps", "clip_coef")),
-        (">= 0", lambda value: value >= 0, ("first_level", "warmstart_steps", "checkpoint_every", "ent_coef",
-                                            "vf_coef", "max_grad_norm")),
+        (
+            "positive",
+            lambda value: value > 0,
+            (
+                "num_tasks",
+                "steps_per_task",
+                "num_envs",
+                "num_steps",
+                "num_minibatches",
+                "update_epochs",
+                "learning_rate",
+                "adam_eps",
+                "trac_adam_eps",
+                "trac_eps",
+                "clip_coef",
+            ),
+        ),
+        (
+            ">= 0",
+            lambda value: value >= 0,
+            ("first_level", "warmstart_steps", "checkpoint_every", "ent_coef", "vf_coef", "max_grad_norm"),
+        ),
         ("in [0, 1]", lambda value: 0 <= value <= 1, ("gamma", "gae_lambda")),
     ):
         for name in names:
@@ -162,13 +195,17 @@ def validate_args(args: Args) -> None:
         refuse(f"--first-level + --num-tasks - 1 must be at most {MAX_LEVEL} (Procgen level seeds are C ints)")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
-        refuse(f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) "
-               f"is not divisible by --num-minibatches {args.num_minibatches}")
+        refuse(
+            f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) "
+            f"is not divisible by --num-minibatches {args.num_minibatches}"
+        )
     if args.steps_per_task < batch_size:
         refuse(f"--steps-per-task {args.steps_per_task} is smaller than one batch ({batch_size} steps)")
     if args.norm_adv and batch_size < 2:  # the std of one advantage is NaN: every update would be NaN
-        refuse(f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) is too small to "
-               "normalize advantages over: at least 2 steps, or --no-norm-adv")
+        refuse(
+            f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) is too small to "
+            "normalize advantages over: at least 2 steps, or --no-norm-adv"
+        )
     if args.warmstart_steps > 0 and args.optimizer != "trac":
         refuse("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
     if not parse_betas(args.trac_betas) or not all(0 <= beta < 1 for beta in parse_betas(args.trac_betas)):
@@ -185,18 +222,26 @@ def memory_needs(args: Args) -> dict:
     batch_size = args.num_envs * args.num_steps
     # A game holds about 0.4 MiB, the rollout uint8 frames, a minibatch's passes about 100 floats per input pixel.
     frame = math.prod(FRAME_SHAPE)
-    return {f"--num-envs {args.num_envs}": args.num_envs * 2**20,
-            f"--num-envs {args.num_envs} x --num-steps {args.num_steps}":
-                batch_size * frame + batch_size // args.num_minibatches * frame * 400,
-            f"--num-tasks {args.num_tasks}": args.num_tasks * 2**10}  # a task's counters: 1 KiB
+    return {
+        f"--num-envs {args.num_envs}": args.num_envs * 2**20,
+        f"--num-envs {args.num_envs} x --num-steps {args.num_steps}": batch_size * frame
+        + batch_size // args.num_minibatches * frame * 400,
+        f"--num-tasks {args.num_tasks}": args.num_tasks * 2**10,
+    }  # a task's counters: 1 KiB
 
 
 def make_env(args: Args, task: int, update: int):
     """num_envs copies of the task's single level, seeded by the run's seed, the task and the update: no generator
     to save (control seeds each episode, Atari draws from a saved generator: one way would change the numbers)."""
     rand_seed = int(np.random.SeedSequence([args.seed, task, update]).generate_state(1)[0] >> 1)
-    return ProcgenEnv(num_envs=args.num_envs, env_name=args.env_id, num_levels=1, start_level=args.first_level + task,
-                      distribution_mode=args.distribution_mode, rand_seed=rand_seed)
+    return ProcgenEnv(
+        num_envs=args.num_envs,
+        env_name=args.env_id,
+        num_levels=1,
+        start_level=args.first_level + task,
+        distribution_mode=args.distribution_mode,
+        rand_seed=rand_seed,
+    )
 
 
 def close_env(envs) -> None:
@@ -271,8 +316,9 @@ class Agent(nn.Module):
             blocks.append(ConvSequence(channels, out_channels))
             channels = out_channels
             height, width = (height + 1) // 2, (width + 1) // 2  # the pool's padding keeps the edge rows
-        self.network = nn.Sequential(*blocks, nn.ReLU(), nn.Flatten(),
-                                     init_layer(nn.Linear(channels * height * width, 256)), nn.ReLU())
+        self.network = nn.Sequential(
+            *blocks, nn.ReLU(), nn.Flatten(), init_layer(nn.Linear(channels * height * width, 256)), nn.ReLU()
+        )
         self.actor = init_layer(nn.Linear(256, num_actions), gain=0.01)
         self.critic = init_layer(nn.Linear(256, 1), gain=1.0)
 
@@ -295,7 +341,6 @@ class Agent(nn.Module):
         return action, log_prob, entropy, self.critic(hidden).squeeze(1)
 
 
-
 def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
     """Adam, or TRAC from the weights as they are around a fresh Adam (the official code); at the end of a warm start
     with --no-warmstart-fresh-adam, TRAC around `warmed_up`, the Adam that warmed up."""
@@ -306,6 +351,7 @@ def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
         base = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=eps)
     return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps) if use_trac else base
 
+
 # ==================================================================================================
 # Run bookkeeping: run dir, metrics, checkpoint, resume, signals, summary, W&B. Byte-identical in the
 # three lifelong scripts (tests/test_bookkeeping.py checks it): a fork edits the algorithm, not this.
@@ -315,6 +361,11 @@ CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other f
 RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
 SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
 PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "trac-optimizer", "tyro")
+
+
+def strict_json(value, **dumps_args) -> str:
+    """JSON that every parser reads: NaN and inf become null (json.dumps writes them as bare words); the rest unchanged."""
+    return json.dumps(json.loads(json.dumps(value), parse_constant=lambda _: None), **dumps_args)
 
 
 def refuse(message: str) -> None:
@@ -350,8 +401,10 @@ def parse_cli():
                 refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; see --help)")
         metrics = os.path.join(run_dir, "metrics.jsonl")  # cut to the checkpoint's rows when the run starts
         if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
-            refuse(f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
-                   "were lost; start it over in a new --run-dir")
+            refuse(
+                f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
+                "were lost; start it over in a new --run-dir"
+            )
         if completed:  # never started over, nor touched: one line, exit code 0
             sys.exit(print(f"{run_dir} holds a completed run ({summary.get('updates')} updates): nothing to resume"))
     for name, value in dataclasses.asdict(args).items():
@@ -364,8 +417,10 @@ def parse_cli():
     if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
         memory = min(memory, torch.cuda.mem_get_info()[1])
     if sum(needs.values()) > memory:
-        refuse(f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
-               f"machine has {memory / 2**30:.1f} GiB")
+        refuse(
+            f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
+            f"machine has {memory / 2**30:.1f} GiB"
+        )
     return args, checkpoint
 
 
@@ -376,15 +431,19 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __init__(self, args, checkpoint, run_name: str, description: dict, total_updates: int):
         # description: the summary's fields that name the run (env_id, num_tasks, the task length)
         self.args, self.description, self.total_updates, self.state, self.wandb = args, description, total_updates, None, None
-        self.stats = checkpoint["stats"] if checkpoint else {"updates": 0, "global_step": 0, "cumulative_reward": 0.0,
-            "last_return": 0.0, "last_scale": None, "task_return_sum": [0.0] * description["num_tasks"],
-            "task_return_count": [0] * description["num_tasks"], "wall_time_s": 0.0}
+        fresh = {"updates": 0, "global_step": 0, "cumulative_reward": 0.0, "last_return": 0.0, "last_scale": None}
+        tasks = {"task_return_sum": [0.0] * description["num_tasks"], "task_return_count": [0] * description["num_tasks"]}
+        self.stats = checkpoint["stats"] if checkpoint else {**fresh, **tasks, "wall_time_s": 0.0}
         self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
-        git = shutil.which("git") and subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe",
-            "--always", "--dirty", "--abbrev=40", "--exclude=*"], capture_output=True, text=True).stdout.strip()  # which code
+        describe = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40"]
+        git = shutil.which("git") and subprocess.run(describe + ["--exclude=*"], capture_output=True, text=True).stdout.strip()
         installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in importlib.metadata.distributions()}
-        self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": not git.endswith("-dirty") if git else None,
-                     "python": sys.version.split()[0], "packages": {name: installed.get(name) for name in PACKAGES}}
+        self.code = {
+            "commit": git.removesuffix("-dirty") if git else None,
+            "clean": not git.endswith("-dirty") if git else None,
+            "python": sys.version.split()[0],
+            "packages": {name: installed.get(name) for name in PACKAGES},
+        }
         try:
             os.makedirs(args.run_dir or "runs", exist_ok=True)
             if args.run_dir is None:  # a dir of its own, even for two identical commands in one second
@@ -396,19 +455,28 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
                 refuse(f"{self.dir} already holds a run; continue it with --resume {self.dir} or pick another --run-dir")
             if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
                 import wandb  # a failed start (no login: W&B's own error) leaves no run behind
-                self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, dir=self.dir,
-                                        name=os.path.basename(os.path.normpath(self.dir)), config=dataclasses.asdict(args),
-                                        resume="allow", id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id))
+
+                self.wandb = wandb.init(
+                    project=args.wandb_project_name,
+                    entity=args.wandb_entity,
+                    dir=self.dir,
+                    name=os.path.basename(os.path.normpath(self.dir)),
+                    config=dataclasses.asdict(args),
+                    resume="allow",
+                    id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id),
+                )
                 self.wandb_run_id = self.wandb.id
             with open(self.path["metrics.jsonl"], "ab") as f:
                 f.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
             self.save(checkpoint=False, completed=False)
-        except OSError as error:  # a run dir in use, a read-only or full disk, a path through a file
-            refuse(f"{args.run_dir} is in use by another process" if isinstance(error, BlockingIOError) else
-                   f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
-        if args.resume:
-            print(f"notice: resuming {self.dir} after update {self.checkpointed}" if checkpoint else
-                  f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
+        except BlockingIOError:  # the lock: another process runs in this dir
+            refuse(f"{args.run_dir} is in use by another process")
+        except OSError as error:  # a read-only or full disk, a path through a file
+            refuse(f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
+        if args.resume and checkpoint:
+            print(f"notice: resuming {self.dir} after update {self.checkpointed}", file=sys.stderr)
+        elif args.resume:
+            print(f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
         self.next_update, self.exit_code, self.stop_requested = self.stats["updates"] + 1, 0, 0
         print(f"{SCRIPT}: updates {self.next_update}-{total_updates}, outputs in {self.dir}", flush=True)
         self.started, self.wall_time_before, self.clock, self.last_print = time.time(), self.stats["wall_time_s"], None, 0
@@ -437,17 +505,27 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         stats["wall_time_s"] = self.wall_time_before + now - self.started
         self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
         sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
-        row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task,
-               "episode_return": stats["last_return"] if episode_returns else None, "episodes": len(episode_returns),
-               "scale": scale, "sps": sps, **fields}
-        self.write("metrics.jsonl", (json.dumps(json.loads(json.dumps(row), parse_constant=lambda _: None)) + "\n").encode())
-        self.stats = stats  # so the summary counts the rows written, and they parse as strict JSON (null for NaN, inf)
+        row = {
+            "update": stats["updates"],
+            "global_step": stats["global_step"],
+            "task": task,
+            "episode_return": stats["last_return"] if episode_returns else None,
+            "episodes": len(episode_returns),
+            "scale": scale,
+            "sps": sps,
+            **fields,
+        }
+        self.write("metrics.jsonl", (strict_json(row) + "\n").encode())
+        self.stats = stats  # once the row is written: the summary counts the rows written
         if self.wandb is not None:
             self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
         if now - self.last_print >= 10 or stats["updates"] == self.total_updates:
-            print(f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
-                  f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
-                  f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}", flush=True)
+            print(
+                f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
+                f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
+                f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}",
+                flush=True,
+            )
             self.last_print = now
         every = self.args.checkpoint_every  # periodic checkpoints; leaving the block saves the last one
         if every and stats["updates"] % every == 0 and stats["updates"] < self.total_updates and not self.stop_requested:
@@ -457,25 +535,47 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         """summary.json (strict JSON), then a checkpoint if asked: a checkpoint that does not fit leaves the last one."""
         stats, buffer = self.stats, io.BytesIO()
         task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
-        self.write("summary.json", json.dumps(json.loads(json.dumps({  # the round trip: null for NaN and inf
-            "script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed,
-            "updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed,
-            "cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means,
-            "final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"],
-            "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)), "code": self.code,
-            "args": dataclasses.asdict(self.args)}), parse_constant=lambda _: None), indent=2).encode())
+        summary = {
+            "script": SCRIPT,
+            **self.description,
+            "optimizer": self.args.optimizer,
+            "seed": self.args.seed,
+            "updates": stats["updates"],
+            "total_timesteps": stats["global_step"],
+            "completed": completed,
+            "cumulative_reward": stats["cumulative_reward"],
+            "task_mean_return": task_means,
+            "final_scale": stats["last_scale"],
+            "wall_time_s": stats["wall_time_s"],
+            "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)),
+            "code": self.code,
+            "args": dataclasses.asdict(self.args),
+        }
+        self.write("summary.json", strict_json(summary, indent=2).encode())
         if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
             cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
-            torch.save({**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"],
-                        "stats": stats, "args": dataclasses.asdict(self.args), "wandb_run_id": self.wandb_run_id,
-                        "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"]),
-                        "rng": {"torch": torch.get_rng_state(), "cuda": cuda}}, buffer)
+            torch.save(
+                {
+                    **self.state(),
+                    "script": SCRIPT,
+                    "format": CHECKPOINT_FORMAT,
+                    "update": stats["updates"],
+                    "stats": stats,
+                    "args": dataclasses.asdict(self.args),
+                    "wandb_run_id": self.wandb_run_id,
+                    "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"]),
+                    "rng": {"torch": torch.get_rng_state(), "cuda": cuda},
+                },
+                buffer,
+            )
             self.write("checkpoint.pt", buffer.getvalue())
             self.checkpointed = stats["updates"]
 
     def write(self, name: str, data: bytes) -> None:
         """A run file written whole (metrics.jsonl: appended to; the others: via a .tmp), or left as it was and an OSError."""
-        path, size = (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        path, size = (
+            (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        )
         try:
             with open(path, "ab" if size else "wb") as f:  # "wb": a .tmp file, or an empty metrics.jsonl
                 f.write(data)
@@ -488,8 +588,9 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
     def __exit__(self, error_type, error, traceback):
         """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
         completed = error_type is None and self.stats["updates"] == self.total_updates
+        checkpoint = error_type is None and self.state is not None and (self.args.checkpoint_every or not completed)
         try:
-            self.save(error_type is None and self.state is not None and (self.args.checkpoint_every or not completed), completed)
+            self.save(checkpoint, completed)
         except OSError as save_error:  # the summary is written first: it fits a disk that the checkpoint fills
             completed, error_type, error = False, error_type or OSError, error or save_error
         if self.wandb is not None:
@@ -500,13 +601,20 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         if error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
             return False  # a crash keeps its traceback
         stopped = error_type in (None, KeyboardInterrupt)  # by a signal: exit 128 + its number (130 Ctrl-C, 143 TERM)
-        self.exit_code = 128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
-        what = (f"interrupted after update {self.stats['updates']}" if error_type is None else
-                f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}")
+        self.exit_code = (
+            128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
+        )
+        what = f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}"
+        if error_type is None:
+            what = f"interrupted after update {self.stats['updates']}"
         saved = f"the checkpoint of update {self.checkpointed}" if self.checkpointed else "no checkpoint yet"
-        print(f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume "
-              f"{self.dir}", file=sys.stderr)
+        print(
+            f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume {self.dir}",
+            file=sys.stderr,
+        )
         return True
+
+
 # End of the run bookkeeping. =====================================================================
 
 
@@ -524,8 +632,12 @@ if __name__ == "__main__":
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
 
     run_name = f"{args.env_id}__{args.exp_name}__{args.optimizer}__{args.seed}__{int(time.time())}"
-    description = {"env_id": args.env_id, "num_tasks": args.num_tasks, "updates_per_task": updates_per_task,
-                   "steps_per_task": args.steps_per_task}
+    description = {
+        "env_id": args.env_id,
+        "num_tasks": args.num_tasks,
+        "updates_per_task": updates_per_task,
+        "steps_per_task": args.steps_per_task,
+    }
     with Run(args, checkpoint, run_name, description, total_updates) as run:
         agent = Agent(FRAME_SHAPE, NUM_ACTIONS).to(device)
         trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
@@ -546,8 +658,12 @@ if __name__ == "__main__":
         advantages_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
 
         def checkpoint_state():
-            return {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "trac_active": trac_active,
-                    "reward_normalizer": normalizer.state() if normalizer is not None else None}
+            return {
+                "agent": agent.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "trac_active": trac_active,
+                "reward_normalizer": normalizer.state() if normalizer is not None else None,
+            }
 
         envs, normalizer, current_task = None, None, None
         for update in range(run.next_update, total_updates + 1):
@@ -619,7 +735,7 @@ if __name__ == "__main__":
             for epoch in range(args.update_epochs):
                 permutation = torch.randperm(batch_size, device=device)
                 for start in range(0, batch_size, minibatch_size):
-                    mb = permutation[start:start + minibatch_size]
+                    mb = permutation[start : start + minibatch_size]
                     _, new_logprob, entropy, new_value = agent.get_action_and_value(b_obs[mb], b_actions[mb])
                     log_ratio = new_logprob - b_logprobs[mb]
                     ratio = log_ratio.exp()
@@ -644,8 +760,13 @@ if __name__ == "__main__":
                     if args.max_grad_norm > 0:
                         nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                     optimizer.step()
-                    logged = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss,
-                              "approx_kl": approx_kl, "clipfrac": clipfrac}  # add an entry here to log another
+                    logged = {
+                        "policy_loss": pg_loss,
+                        "value_loss": v_loss,
+                        "entropy": entropy_loss,
+                        "approx_kl": approx_kl,
+                        "clipfrac": clipfrac,
+                    }  # add an entry here to log another
                     logged_sums = logged_sums + torch.stack(list(logged.values())).detach()  # no host sync
             num_minibatches = args.update_epochs * args.num_minibatches
             logged_means = dict(zip(logged, (logged_sums / num_minibatches).tolist()))  # waits for the update
@@ -654,13 +775,19 @@ if __name__ == "__main__":
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
             # log: one metrics.jsonl row (add a field here to log it)
-            fields = {"level": level, **logged_means,
-                      "learning_rate": optimizer.param_groups[0]["lr"],
-                      "raw_reward_mean": raw_reward_sum / batch_size, "learned_reward_mean": float(rewards_buf.mean()),
-                      "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
-                      "scale_clips": optimizer.clipped_steps - clips_before if trac_active else None, "env_time_s": env_time,
-                      "inference_time_s": rollout_time - env_time, "update_time_s": update_time,
-                      "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None}
+            fields = {
+                "level": level,
+                **logged_means,
+                "learning_rate": optimizer.param_groups[0]["lr"],
+                "raw_reward_mean": raw_reward_sum / batch_size,
+                "learned_reward_mean": float(rewards_buf.mean()),
+                "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
+                "scale_clips": optimizer.clipped_steps - clips_before if trac_active else None,
+                "env_time_s": env_time,
+                "inference_time_s": rollout_time - env_time,
+                "update_time_s": update_time,
+                "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None,
+            }
             if (update - 1) % updates_per_task == 0:
                 fields["obs_fingerprint"] = task_fingerprint
             scale = float(optimizer.scale) if trac_active else None

@@ -73,14 +73,19 @@ MAX_ABS_H = 1e100
 # Bases that, without weight decay, move a parameter by an amount computed from its gradient and
 # their own state only: stepping theta_base - theta_ref gives the same update as stepping theta_base.
 _TRANSLATION_INVARIANT = (
-    torch.optim.SGD, torch.optim.Adam, torch.optim.AdamW, torch.optim.Adamax,
-    torch.optim.NAdam, torch.optim.RAdam, torch.optim.RMSprop, torch.optim.Adagrad,
+    torch.optim.SGD,
+    torch.optim.Adam,
+    torch.optim.AdamW,
+    torch.optim.Adamax,
+    torch.optim.NAdam,
+    torch.optim.RAdam,
+    torch.optim.RMSprop,
+    torch.optim.Adagrad,
 )
 # Gradients of fewer elements are gathered into one buffer for h: below this size one dot's fixed
 # cost (about 3 us on a CPU) outweighs the extra pass over the data.
 _GATHER_BELOW = 1 << 16
-_STATE_KEYS = ("base", "reference", "base_iterate", "displacement", "v", "sigma", "scale", "betas", "eps",
-               "nonfinite_steps")
+_STATE_KEYS = ("base", "reference", "base_iterate", "displacement", "v", "sigma", "scale", "betas", "eps", "nonfinite_steps")
 
 __all__ = ["TRAC"]
 
@@ -118,11 +123,15 @@ class TRAC(torch.optim.Optimizer):
         if isinstance(base, TRAC):
             raise TypeError("TRAC cannot wrap another TRAC")
         if _needs_closure(base):
-            raise TypeError(f"TRAC cannot wrap {type(base).__name__}: its step() re-evaluates the loss through a "
-                            "closure at weights it picks, and TRAC runs the network at other weights")
+            raise TypeError(
+                f"TRAC cannot wrap {type(base).__name__}: its step() re-evaluates the loss through a "
+                "closure at weights it picks, and TRAC runs the network at other weights"
+            )
         if not betas or not all(0.0 <= b < 1.0 for b in betas):
-            raise ValueError(f"betas must be a non-empty sequence in [0, 1), got {betas} (a beta of 1 lets a tuner's "
-                             "state grow without bound)")
+            raise ValueError(
+                f"betas must be a non-empty sequence in [0, 1), got {betas} (a beta of 1 lets a tuner's "
+                "state grow without bound)"
+            )
         if not 0.0 < eps < math.inf:  # an infinite eps makes every tuner output inf, and the weights NaN
             raise ValueError(f"eps must be positive and finite, got {eps}")
         self.betas = tuple(float(b) for b in betas)
@@ -229,8 +238,10 @@ class TRAC(torch.optim.Optimizer):
         self._v = v = [beta_squared * v_j + h_squared for beta_squared, v_j in zip(self._betas_squared, self._v)]
         self._sigma = sigma = [beta * sigma_j - h for beta, sigma_j in zip(self.betas, self._sigma)]
         # Steps 3-4 (Alg. 2's output, Alg. 1's sum): S_{t+1} = sum_j eps/erfi(1/sqrt 2) erfi(sigma_j/(sqrt(2 v_j)+eps)).
-        total = sum(float(erfi(min(max(sigma_j / (math.sqrt(2.0 * v_j) + eps), -MAX_ERFI_ARG), MAX_ERFI_ARG)))
-                    for sigma_j, v_j in zip(sigma, v))
+        total = sum(
+            float(erfi(min(max(sigma_j / (math.sqrt(2.0 * v_j) + eps), -MAX_ERFI_ARG), MAX_ERFI_ARG)))
+            for sigma_j, v_j in zip(sigma, v)
+        )
         self._scale = self._tuner_gain * total
 
     def _views(self, name):
@@ -278,8 +289,10 @@ class TRAC(torch.optim.Optimizer):
             raise ValueError(f"not a TRAC state: it lacks {', '.join(missing)}")
         self._check_base(state)
         if list(state["betas"]) != list(self.betas) or state["eps"] != self.eps:
-            raise ValueError(f"TRAC state has betas={state['betas']}, eps={state['eps']}; "
-                             f"this TRAC has betas={list(self.betas)}, eps={self.eps}")
+            raise ValueError(
+                f"TRAC state has betas={state['betas']}, eps={state['eps']}; "
+                f"this TRAC has betas={list(self.betas)}, eps={self.eps}"
+            )
         for key in ("v", "sigma"):
             if not isinstance(state[key], torch.Tensor) or state[key].shape != (len(self.betas),):
                 raise ValueError(f"TRAC state's {key} must be a tensor of {len(self.betas)} values")
@@ -302,21 +315,20 @@ class TRAC(torch.optim.Optimizer):
             raise ValueError("TRAC state's base is not an optimizer's state_dict")
         saved_class = state.get("base_class")
         if saved_class is not None and saved_class != kind:
-            raise ValueError(f"TRAC state's base is {saved_class}, this TRAC's base is {kind}: "
-                             f"load it into a TRAC around {saved_class}")
+            raise ValueError(
+                f"TRAC state's base is {saved_class}, this TRAC's base is {kind}: load it into a TRAC around {saved_class}"
+            )
         # A state saved before TRAC recorded base_class: groups lacking this base's hyperparameters are another kind's.
         needed = {key for group in self.param_groups for key in group} - {"params"}
         lacking = sorted({key for group in groups for key in needed - group.keys()})
         if saved_class is None and lacking:
-            raise ValueError(f"TRAC state's base is not this TRAC's {kind}: its parameter groups lack "
-                             f"{', '.join(lacking)}")
+            raise ValueError(f"TRAC state's base is not this TRAC's {kind}: its parameter groups lack {', '.join(lacking)}")
 
     def __getstate__(self):
         # torch's Optimizer pickles only defaults, state and param_groups, which would lose the base,
         # the buffers and the tuners. Everything travels but torch's hook registries (its
         # __setstate__ makes new, empty ones, as for any optimizer) and an lr scheduler's wrapper of step.
-        return {key: value for key, value in self.__dict__.items()
-                if not key.startswith("_optimizer_") and key != "step"}
+        return {key: value for key, value in self.__dict__.items() if not key.startswith("_optimizer_") and key != "step"}
 
     def __repr__(self):
         return f"TRAC(betas={list(self.betas)}, eps={self.eps}, scale={self._scale:.6g},\n  base={self.base!r})"
@@ -382,16 +394,22 @@ class _Block:
     def gradients(self):
         """The parameters' gradients, once the parameters are checked to be as TRAC left them."""
         if [p.data_ptr() for p in self.params] != self._theta_pointers:
-            raise RuntimeError("a parameter's data was replaced since TRAC was built (model.to(), .double(), "
-                               "assigning .data): move or convert the model before building its optimizers, "
-                               "or call reset_reference() to restart TRAC from the weights as they are")
+            raise RuntimeError(
+                "a parameter's data was replaced since TRAC was built (model.to(), .double(), "
+                "assigning .data): move or convert the model before building its optimizers, "
+                "or call reset_reference() to restart TRAC from the weights as they are"
+            )
         if [p._version for p in self.params] != self._versions:
-            raise RuntimeError("the weights were changed in place since TRAC's last step (model.load_state_dict, "
-                               "an in-place edit), and TRAC would undo that: call reset_reference() to make them "
-                               "TRAC's new reference point, or load TRAC's own state with load_state_dict")
+            raise RuntimeError(
+                "the weights were changed in place since TRAC's last step (model.load_state_dict, "
+                "an in-place edit), and TRAC would undo that: call reset_reference() to make them "
+                "TRAC's new reference point, or load TRAC's own state with load_state_dict"
+            )
         if any(p.grad is not None and p.grad.layout != torch.strided for p in self.params):
-            raise RuntimeError("TRAC needs dense gradients, got a sparse one (nn.Embedding(sparse=True), say): use "
-                               "dense gradients, or torch.optim.SparseAdam without TRAC")
+            raise RuntimeError(
+                "TRAC needs dense gradients, got a sparse one (nn.Embedding(sparse=True), say): use "
+                "dense gradients, or torch.optim.SparseAdam without TRAC"
+            )
         return [p.grad for p in self.params]
 
     def point_parameters_at_base_iterate(self, translation_invariant):
@@ -426,8 +444,11 @@ class _Block:
         # The saved theta_base is kept as saved, in case the next step's base steps a stored one.
         self.base = torch.empty_like(self.theta)
         self.base_views = self._views(self.base)
-        for views, saved in ((self.ref_views, references), (self.base_views, base_iterates),
-                             (self.delta_views, displacements)):
+        for views, saved in (
+            (self.ref_views, references),
+            (self.base_views, base_iterates),
+            (self.delta_views, displacements),
+        ):
             for view, tensor in zip(views, saved):
                 view.copy_(tensor)
         self._versions = [p._version for p in self.params]
@@ -469,8 +490,12 @@ def _inner_product(blocks, grads):
         h += float(sums[0] if len(sums) == 1 else torch.stack([s.double() for s in sums]).sum())
     if math.isfinite(h):
         return h
-    pairs = [(g.reshape(-1), d) for block, block_grads in zip(blocks, grads)
-             for g, d in zip(block_grads, block.flat_deltas) if g is not None]
+    pairs = [
+        (g.reshape(-1), d)
+        for block, block_grads in zip(blocks, grads)
+        for g, d in zip(block_grads, block.flat_deltas)
+        if g is not None
+    ]
     if not all(torch.isfinite(g).all() for g, _ in pairs):
         return None
     # A float32 overflow of finite inputs; float64 holds any product of two float32s. (float64

@@ -50,28 +50,49 @@ def control_agent():
 
 def mlp_216k():
     return nn.Sequential(
-        nn.Linear(64, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
-        nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 10),
+        nn.Linear(64, 256),
+        nn.ReLU(),
+        nn.Linear(256, 256),
+        nn.ReLU(),
+        nn.Linear(256, 256),
+        nn.ReLU(),
+        nn.Linear(256, 256),
+        nn.ReLU(),
+        nn.Linear(256, 10),
     )
 
 
 def mlp_25m():
     """A 25M-parameter MLP: the size where a GPU step is bound by memory traffic, not launches."""
-    return nn.Sequential(nn.Linear(1024, 2560), nn.ReLU(), nn.Linear(2560, 2560), nn.ReLU(), nn.Linear(2560, 2560),
-                         nn.ReLU(), nn.Linear(2560, 2560), nn.ReLU(), nn.Linear(2560, 1024))
+    return nn.Sequential(
+        nn.Linear(1024, 2560),
+        nn.ReLU(),
+        nn.Linear(2560, 2560),
+        nn.ReLU(),
+        nn.Linear(2560, 2560),
+        nn.ReLU(),
+        nn.Linear(2560, 2560),
+        nn.ReLU(),
+        nn.Linear(2560, 1024),
+    )
 
 
 def impala_cnn_84():
     """The Atari script's IMPALA CNN trunk plus heads (4x84x84 input), about 1.07M parameters."""
 
     def residual(channels):
-        return nn.Sequential(nn.ReLU(), nn.Conv2d(channels, channels, 3, padding=1),
-                             nn.ReLU(), nn.Conv2d(channels, channels, 3, padding=1))
+        return nn.Sequential(
+            nn.ReLU(), nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(), nn.Conv2d(channels, channels, 3, padding=1)
+        )
 
     layers, in_channels = [], 4
     for channels in (16, 32, 32):
-        layers += [nn.Conv2d(in_channels, channels, 3, padding=1), nn.MaxPool2d(3, 2, padding=1),
-                   residual(channels), residual(channels)]
+        layers += [
+            nn.Conv2d(in_channels, channels, 3, padding=1),
+            nn.MaxPool2d(3, 2, padding=1),
+            residual(channels),
+            residual(channels),
+        ]
         in_channels = channels
     layers += [nn.ReLU(), nn.Flatten(), nn.Linear(32 * 11 * 11, 256), nn.ReLU(), nn.Linear(256, 19)]
     return nn.Sequential(*layers)
@@ -102,8 +123,7 @@ def make_optimizers(build_model, device, log_dir):
     try:
         from trac_optimizer import start_trac
     except ImportError:
-        print("note: trac-optimizer not installed (pip install -r benchmarks/requirements.txt); skipping it",
-              file=sys.stderr)
+        print("note: trac-optimizer not installed (pip install -r benchmarks/requirements.txt); skipping it", file=sys.stderr)
     else:
         reference_cls = start_trac(os.path.join(log_dir, "trac_reference.log"), torch.optim.Adam)
         optimizers["reference"] = reference_cls(models["reference"].parameters(), lr=1e-3)
@@ -151,9 +171,19 @@ def measure(args):
 
 
 def run_in_fresh_process(args):
-    command = [sys.executable, os.path.abspath(__file__), "--device", args.device, "--steps", str(args.steps),
-               "--rounds", str(args.rounds), "--models", args.models, "--one-process"] + (
-                   ["--cold-cache"] if args.cold_cache else [])
+    command = [
+        sys.executable,
+        os.path.abspath(__file__),
+        "--device",
+        args.device,
+        "--steps",
+        str(args.steps),
+        "--rounds",
+        str(args.rounds),
+        "--models",
+        args.models,
+        "--one-process",
+    ] + (["--cold-cache"] if args.cold_cache else [])
     done = subprocess.run(command, check=True, stdout=subprocess.PIPE, text=True)
     return json.loads(done.stdout.splitlines()[-1])
 
@@ -171,8 +201,9 @@ def main():
     parser.add_argument("--processes", type=int, default=5, help="fresh processes, one draw each")
     parser.add_argument("--steps", type=int, default=50, help="steps per optimizer per round")
     parser.add_argument("--rounds", type=int, default=15)
-    parser.add_argument("--cold-cache", action="store_true",
-                        help="evict the caches between steps (256 MiB pass, untimed), as training does")
+    parser.add_argument(
+        "--cold-cache", action="store_true", help="evict the caches between steps (256 MiB pass, untimed), as training does"
+    )
     parser.add_argument("--models", default=DEFAULT_MODELS, help=f"comma-separated, from: {', '.join(MODELS)}")
     parser.add_argument("--one-process", action="store_true", help=argparse.SUPPRESS)  # a worker's draw, as JSON
     args = parser.parse_args()
@@ -192,17 +223,28 @@ def main():
         print(json.dumps(measure(args)))
         return
 
-    print(f"device={args.device} torch={torch.__version__} threads={torch.get_num_threads()} processes={args.processes} "
-          f"steps={args.steps} rounds={args.rounds} cold_cache={args.cold_cache}", flush=True)
+    print(
+        f"device={args.device} torch={torch.__version__} threads={torch.get_num_threads()} processes={args.processes} "
+        f"steps={args.steps} rounds={args.rounds} cold_cache={args.cold_cache}",
+        flush=True,
+    )
     draws = []
     for index in range(args.processes):
         draws.append(run_in_fresh_process(args))
-        print(f"process {index + 1}/{args.processes}: " + ", ".join(
-            f"{model} TRAC/Adam {ms['trac'] / ms['adam']:.2f}x, foreach {ms['trac_foreach'] / ms['adam_foreach']:.2f}x, "
-            f"fused {ms['trac_fused'] / ms['adam_fused']:.2f}x" for model, (_, ms) in draws[-1].items()), flush=True)
-    print("| model | params | Adam (ms) | TRAC(Adam) (ms) | TRAC / Adam | Adam foreach (ms) "
-          "| TRAC(Adam foreach) (ms) | TRAC / Adam, foreach | Adam fused (ms) | TRAC(Adam fused) (ms) "
-          "| TRAC / Adam, fused | reference (ms) | reference / TRAC |")
+        print(
+            f"process {index + 1}/{args.processes}: "
+            + ", ".join(
+                f"{model} TRAC/Adam {ms['trac'] / ms['adam']:.2f}x, foreach {ms['trac_foreach'] / ms['adam_foreach']:.2f}x, "
+                f"fused {ms['trac_fused'] / ms['adam_fused']:.2f}x"
+                for model, (_, ms) in draws[-1].items()
+            ),
+            flush=True,
+        )
+    print(
+        "| model | params | Adam (ms) | TRAC(Adam) (ms) | TRAC / Adam | Adam foreach (ms) "
+        "| TRAC(Adam foreach) (ms) | TRAC / Adam, foreach | Adam fused (ms) | TRAC(Adam fused) (ms) "
+        "| TRAC / Adam, fused | reference (ms) | reference / TRAC |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for model, (n_params, _) in draws[0].items():
         ms = [draw[model][1] for draw in draws]
@@ -214,8 +256,10 @@ def main():
             return spread([m[top] / m[bottom] for m in ms], unit="x")
 
         reference = f"{time_of('reference')} | {ratio('reference', 'trac')}" if "reference" in ms[0] else "- | -"
-        pairs = " | ".join(f"{time_of('adam' + suffix)} | {time_of('trac' + suffix)} | {ratio('trac' + suffix, 'adam' + suffix)}"
-                           for suffix in ("", "_foreach", "_fused"))
+        pairs = " | ".join(
+            f"{time_of('adam' + suffix)} | {time_of('trac' + suffix)} | {ratio('trac' + suffix, 'adam' + suffix)}"
+            for suffix in ("", "_foreach", "_fused")
+        )
         print(f"| {model} | {n_params:,} | {pairs} | {reference} |")
 
 

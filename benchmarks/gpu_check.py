@@ -31,11 +31,38 @@ SCRIPT_RUNS = {
     "ppo_atari_lifelong.py": ["--games", "atari6", "--num-tasks", "1", "--steps-per-task", "12000"],
 }
 QUICK_SCRIPT_RUNS = {
-    "ppo_procgen_lifelong.py": ["--env-id", "chaser", "--num-tasks", "1", "--num-envs", "2", "--num-steps", "16",
-                                "--num-minibatches", "2", "--steps-per-task", "64"],
-    "ppo_atari_lifelong.py": ["--games", "Qbert", "--num-tasks", "1", "--num-envs", "2", "--num-steps", "16",
-                              "--num-minibatches", "2", "--update-epochs", "1", "--steps-per-task", "64",
-                              "--preprocessing", "deepmind"],
+    "ppo_procgen_lifelong.py": [
+        "--env-id",
+        "chaser",
+        "--num-tasks",
+        "1",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "16",
+        "--num-minibatches",
+        "2",
+        "--steps-per-task",
+        "64",
+    ],
+    "ppo_atari_lifelong.py": [
+        "--games",
+        "Qbert",
+        "--num-tasks",
+        "1",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "16",
+        "--num-minibatches",
+        "2",
+        "--update-epochs",
+        "1",
+        "--steps-per-task",
+        "64",
+        "--preprocessing",
+        "deepmind",
+    ],
 }
 
 
@@ -50,17 +77,24 @@ def run(command, timeout, env=None):
 
 def check_trac_tests(device, quick, timeout):
     subset = ["-k", "noisy_quadratic or nonfinite_first or several_dtypes"] if quick else []  # CI runs them all anyway
-    code, output = run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_trac.py",
-                        *subset], timeout, env={**os.environ, "TRAC_TEST_DEVICE": device})
+    code, output = run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_trac.py", *subset],
+        timeout,
+        env={**os.environ, "TRAC_TEST_DEVICE": device},
+    )
     summary = re.findall(r"^=*\s*(\d+ passed.*?)\s*=*$", output, re.M)
     return code == 0, f"`tests/test_trac.py` on {device}: " + (summary[-1] if summary else output.strip()[-300:])
 
 
 def check_step_speed(device, quick, timeout):
-    flags = (["--models", "control", "--processes", "1", "--steps", "2", "--rounds", "1"] if quick else
-             ["--models", "IMPALA CNN,MLP 25M", "--processes", "3", "--steps", "30", "--rounds", "10"])
-    code, output = run([sys.executable, os.path.join(ROOT, "benchmarks", "bench_trac_step.py"), "--device", device,
-                        *flags], timeout)
+    flags = (
+        ["--models", "control", "--processes", "1", "--steps", "2", "--rounds", "1"]
+        if quick
+        else ["--models", "IMPALA CNN,MLP 25M", "--processes", "3", "--steps", "30", "--rounds", "10"]
+    )
+    code, output = run(
+        [sys.executable, os.path.join(ROOT, "benchmarks", "bench_trac_step.py"), "--device", device, *flags], timeout
+    )
     table = [line for line in output.splitlines() if line.startswith("|")]
     return code == 0 and len(table) >= 3, "\n".join(table) if table else output.strip()[-600:]
 
@@ -70,9 +104,22 @@ def check_script(script, optimizer, device, quick, out_dir, timeout):
     run_dir = os.path.join(out_dir, f"{script[:-3]}-{optimizer}")
     flags = (QUICK_SCRIPT_RUNS if quick else SCRIPT_RUNS)[script]
     device_flag = "--cuda" if device == "cuda" else "--no-cuda"
-    code, output = run([sys.executable, os.path.join(ROOT, script), *flags, "--optimizer", optimizer, device_flag,
-                        "--checkpoint-every", "0", "--run-dir", run_dir], timeout,
-                       env={**os.environ, "WANDB_MODE": "disabled"})
+    code, output = run(
+        [
+            sys.executable,
+            os.path.join(ROOT, script),
+            *flags,
+            "--optimizer",
+            optimizer,
+            device_flag,
+            "--checkpoint-every",
+            "0",
+            "--run-dir",
+            run_dir,
+        ],
+        timeout,
+        env={**os.environ, "WANDB_MODE": "disabled"},
+    )
     try:
         with open(os.path.join(run_dir, "metrics.jsonl")) as f:
             rows = [json.loads(line) for line in f]
@@ -87,8 +134,10 @@ def check_script(script, optimizer, device, quick, out_dir, timeout):
     memory = rows[-1].get("peak_gpu_memory_mib")
     memory_text = f"{memory / 1024:.2f} GiB" if memory is not None else "-"
     batch = rows[0]["global_step"]
-    return True, (f"| {script} | {optimizer} | {batch} | {steps / total:,.0f} | {memory_text} | {100 * env / total:.0f}% | "
-                  f"{100 * inference / total:.0f}% | {100 * update / total:.0f}% |")
+    return True, (
+        f"| {script} | {optimizer} | {batch} | {steps / total:,.0f} | {memory_text} | {100 * env / total:.0f}% | "
+        f"{100 * inference / total:.0f}% | {100 * update / total:.0f}% |"
+    )
 
 
 def main():
@@ -116,8 +165,10 @@ def main():
                 rows.append(results[-1][1])
                 print(rows[-1], flush=True)
     ok = all(passed for passed, _ in results)
-    print(f"\n### GPU check: {name}, torch {torch.__version__}, {time.strftime('%Y-%m-%d')}, "
-          f"`python benchmarks/gpu_check.py{' --quick' if args.quick else ''}` ({time.time() - started:.0f} s)\n")
+    print(
+        f"\n### GPU check: {name}, torch {torch.__version__}, {time.strftime('%Y-%m-%d')}, "
+        f"`python benchmarks/gpu_check.py{' --quick' if args.quick else ''}` ({time.time() - started:.0f} s)\n"
+    )
     print(results[0][1] + "\n")
     print("One optimizer step, ms (median [range] over fresh processes):\n")
     print(results[1][1] + "\n")

@@ -91,7 +91,7 @@ def table_summary(run_dir: str) -> dict:
 def read_metrics(path: str) -> list:
     rows = []
     try:
-        with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
+        with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
             for line in f:
                 try:
                     row = json.loads(line)
@@ -170,8 +170,15 @@ def load_runs(roots: list, include_incomplete: bool = False, custom: dict = None
                 if problem:
                     raise RunFileError(f"{path}: {problem} (two processes writing one run dir leave this)")
                 saved = summary.get("args", summary)
-                run = Run(path, summary, rows, suite_of(summary["script"]), env_label(saved),
-                          method_of(saved, summary["script"], custom), summary["seed"])
+                run = Run(
+                    path,
+                    summary,
+                    rows,
+                    suite_of(summary["script"]),
+                    env_label(saved),
+                    method_of(saved, summary["script"], custom),
+                    summary["seed"],
+                )
             except (RunFileError, KeyError) as error:  # KeyError: the args lack env_id (or games)
                 reason = f"{path}/summary.json lacks {error}" if isinstance(error, KeyError) else str(error)
                 note(f"warning: {reason}; left out")
@@ -180,12 +187,16 @@ def load_runs(roots: list, include_incomplete: bool = False, custom: dict = None
             if not run.completed:
                 incomplete += 1
             elif not math.isclose(cumulative_reward(run.rows), summary["cumulative_reward"], rel_tol=1e-6, abs_tol=1e-6):
-                note(f"warning: {path}: summary.json's cumulative_reward {summary['cumulative_reward']} is not "
-                     f"metrics.jsonl's {cumulative_reward(run.rows)}; using metrics.jsonl")
+                note(
+                    f"warning: {path}: summary.json's cumulative_reward {summary['cumulative_reward']} is not "
+                    f"metrics.jsonl's {cumulative_reward(run.rows)}; using metrics.jsonl"
+                )
             runs.append(run)
     if incomplete:
-        note(f"note: {incomplete} incomplete run(s) found; "
-             + ("included (partial sums)" if include_incomplete else "skipped (--include-incomplete counts them)"))
+        note(
+            f"note: {incomplete} incomplete run(s) found; "
+            + ("included (partial sums)" if include_incomplete else "skipped (--include-incomplete counts them)")
+        )
     if left_out:
         note(f"note: {left_out} run dir(s) left out, named in the warnings above")
     seen, unique = {}, []
@@ -206,8 +217,10 @@ def group_runs(runs: list) -> dict:
         groups.setdefault((run.env, run.method), []).append(run)
     for (env, method), members in groups.items():
         if len({len(run.rows) for run in members}) > 1:
-            note(f"warning: the {env}/{method} runs differ in length ({sorted({len(r.rows) for r in members})} "
-                 f"updates); their sums are not comparable")
+            note(
+                f"warning: the {env}/{method} runs differ in length ({sorted({len(r.rows) for r in members})} "
+                f"updates); their sums are not comparable"
+            )
     return groups
 
 
@@ -230,8 +243,9 @@ def keep_methods(runs: list, spec: str) -> tuple:
     found = ordered_methods(runs)
     missing = [m for m in order if m not in found]
     if not order or missing:
-        sys.exit(f"error: --methods {spec!r}: no runs of {', '.join(missing) or 'any method'}; "
-                 f"the runs hold {', '.join(found)}")
+        sys.exit(
+            f"error: --methods {spec!r}: no runs of {', '.join(missing) or 'any method'}; the runs hold {', '.join(found)}"
+        )
     return [run for run in runs if run.method in order], order
 
 
@@ -243,21 +257,24 @@ def mean_se(values) -> tuple:
 
 # Seed k gives every method of a script the same shift schedule, the same episode seeds and, where the
 # networks have the same shape, the same initial weights (tests/test_paired_seeds.py checks it), so two
-# methods' runs at one seed are a pair. The rule of every p-value and interval here: pair on the seeds both methods have when there
-# are at least MIN_COMMON_SEEDS of them (the other seeds are dropped, and the tables say how many);
+# methods' runs at one seed are a pair. The rule of every p-value and interval here: pair on the seeds both methods
+# have when there are at least MIN_COMMON_SEEDS of them (the other seeds are dropped, and the tables say how many);
 # otherwise Welch's unpaired test on all the seeds of each; – where that too has fewer than 2 a side.
 MIN_COMMON_SEEDS = 2
-PAIRING_RULE = (f"paired t-test (scipy.stats.ttest_rel) on the seeds both methods have (a seed gives every "
-                f"method the same shift schedule and episode seeds, and the same initial weights where the networks "
-                f"match), when they have at least {MIN_COMMON_SEEDS} "
-                f"in common (a method's other seeds are left out); otherwise Welch's t-test on all their seeds "
-                f"(unequal variances, scipy.stats.ttest_ind(equal_var=False)); – where either side has fewer than 2")
+PAIRING_RULE = (
+    f"paired t-test (scipy.stats.ttest_rel) on the seeds both methods have (a seed gives every "
+    f"method the same shift schedule and episode seeds, and the same initial weights where the networks "
+    f"match), when they have at least {MIN_COMMON_SEEDS} "
+    f"in common (a method's other seeds are left out); otherwise Welch's t-test on all their seeds "
+    f"(unequal variances, scipy.stats.ttest_ind(equal_var=False)); – where either side has fewer than 2"
+)
 
 
 @dataclass
 class Comparison:
     """`mine` minus `theirs` under the pairing rule: test is "paired", "Welch" or None (too few seeds);
     difference is the paired mean difference over the common seeds, or Welch's difference of the means."""
+
     test: object
     difference: float
     low: float
@@ -299,7 +316,8 @@ def comparison_note(comparisons: list) -> str:
     welch = len(made) - len(paired)
     text = f"Here {len(paired)} of the {len(made)} comparisons are paired"
     if dropped:
-        text += f" ({len(dropped)} of them on fewer seeds than a method has: {'; '.join(sorted({c.seeds_text() for c in dropped}))})"
+        fewer = "; ".join(sorted({c.seeds_text() for c in dropped}))
+        text += f" ({len(dropped)} of them on fewer seeds than a method has: {fewer})"
     return text + (f" and {welch} Welch's." if welch else ".")
 
 
@@ -333,9 +351,11 @@ def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int,
     envs = ordered_envs(runs)
     sums = cumulative_sums(groups, scale)
     scale_text = "" if scale == 1 else f" (divided by {scale:g})"
-    out = [f"### Cumulative reward{scale_text}: mean ± standard error over seeds (number of seeds)", "",
-           markdown_table(["env", *methods], [[env, *(cell(sums.get((env, m), []), decimals) for m in methods)]
-                                              for env in envs])]
+    out = [
+        f"### Cumulative reward{scale_text}: mean ± standard error over seeds (number of seeds)",
+        "",
+        markdown_table(["env", *methods], [[env, *(cell(sums.get((env, m), []), decimals) for m in methods)] for env in envs]),
+    ]
 
     others = [m for m in methods if m != ours]
     if ours not in methods or not others:
@@ -353,13 +373,24 @@ def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int,
     for suite in dict.fromkeys(suites[env] for env in envs):
         in_suite = [improvement[env] for env in envs if suites[env] == suite and env in improvement]
         if in_suite:
-            rows.append([f"**{suite}** (mean over {len(in_suite)} env{'s' * (len(in_suite) > 1)})", f"{np.mean(in_suite):+.1%}", *[""] * len(others)])
-    out += ["", f"### {ours} against the others", "",
-            markdown_table(["env", f"normalized improvement over {baseline}", *(f"p vs {m}" for m in others)], rows), "",
-            f"Normalized improvement: ({ours} - {baseline}) / |{baseline}|, on the mean cumulative rewards over seeds "
-            f"of each env; a suite's number is the mean over its envs (the paper reports normalized improvement per "
-            f"suite). p: two-sided, between the per-seed cumulative rewards of {ours} and the other method: a "
-            f"{PAIRING_RULE}. {comparison_note(comparisons)}"]
+            rows.append(
+                [
+                    f"**{suite}** (mean over {len(in_suite)} env{'s' * (len(in_suite) > 1)})",
+                    f"{np.mean(in_suite):+.1%}",
+                    *[""] * len(others),
+                ]
+            )
+    out += [
+        "",
+        f"### {ours} against the others",
+        "",
+        markdown_table(["env", f"normalized improvement over {baseline}", *(f"p vs {m}" for m in others)], rows),
+        "",
+        f"Normalized improvement: ({ours} - {baseline}) / |{baseline}|, on the mean cumulative rewards over seeds "
+        f"of each env; a suite's number is the mean over its envs (the paper reports normalized improvement per "
+        f"suite). p: two-sided, between the per-seed cumulative rewards of {ours} and the other method: a "
+        f"{PAIRING_RULE}. {comparison_note(comparisons)}",
+    ]
     return "\n".join(out)
 
 
@@ -381,48 +412,71 @@ def difference_table(runs: list, groups: dict, methods: list, scale: float, deci
             row.append(f"{c.difference:+.{decimals}f} [{c.low:+.{decimals}f}, {c.high:+.{decimals}f}] ({c.seeds_text()})")
         rows.append(row)
     scale_text = "" if scale == 1 else f", divided by {scale:g}"
-    return "\n".join([f"### {ours} minus the others: difference of cumulative rewards{scale_text} [95% "
-                      "confidence interval] (test, seeds)", "", markdown_table(["env", *(f"{ours} - {m}" for m in others)],
-                                                                         rows), "",
-                      "Paired where both methods have at least 2 seeds in common: the mean over those seeds of the "
-                      "per-seed difference, and the paired t interval, scipy.stats.ttest_rel(...).confidence_interval"
-                      "(0.95) (\"paired, n seeds of a vs b\" where a method's other seeds are left out). Otherwise the "
-                      "difference of the means over all seeds and Welch's interval, scipy.stats.ttest_ind(equal_var="
-                      "False).confidence_interval(0.95) (\"Welch, a vs b\"); – where either method has fewer than 2 "
-                      f"seeds. The p-values follow the same rule. {comparison_note(comparisons)}"])
+    return "\n".join(
+        [
+            f"### {ours} minus the others: difference of cumulative rewards{scale_text} [95% "
+            "confidence interval] (test, seeds)",
+            "",
+            markdown_table(["env", *(f"{ours} - {m}" for m in others)], rows),
+            "",
+            "Paired where both methods have at least 2 seeds in common: the mean over those seeds of the "
+            "per-seed difference, and the paired t interval, scipy.stats.ttest_rel(...).confidence_interval"
+            '(0.95) ("paired, n seeds of a vs b" where a method\'s other seeds are left out). Otherwise the '
+            "difference of the means over all seeds and Welch's interval, scipy.stats.ttest_ind(equal_var="
+            'False).confidence_interval(0.95) ("Welch, a vs b"); – where either method has fewer than 2 '
+            f"seeds. The p-values follow the same rule. {comparison_note(comparisons)}",
+        ]
+    )
 
 
 def per_task_tables(runs: list, groups: dict, all_methods: list, decimals: int) -> str:
     out = []
     for env in ordered_envs(runs):
         methods = [m for m in all_methods if (env, m) in groups]
-        num_tasks = max(max(run.summary.get("num_tasks") or 0, 1 + max((row["task"] for row in run.rows), default=0))
-                        for m in methods for run in groups[(env, m)])
+        num_tasks = max(
+            max(run.summary.get("num_tasks") or 0, 1 + max((row["task"] for row in run.rows), default=0))
+            for m in methods
+            for run in groups[(env, m)]
+        )
         rows = []
         for method in methods:
             means = [task_mean_returns(run.rows, num_tasks) for run in groups[(env, method)]]
-            rows.append([method, *(cell([m[task] for m in means if m[task] is not None], decimals)
-                                   for task in range(num_tasks))])
-        out += [f"### Mean return per task: {env} mean ± standard error over seeds (number of seeds)", "",
-                markdown_table(["method", *(f"task {t + 1}" for t in range(num_tasks))], rows), ""]
+            rows.append(
+                [method, *(cell([m[task] for m in means if m[task] is not None], decimals) for task in range(num_tasks))]
+            )
+        out += [
+            f"### Mean return per task: {env} mean ± standard error over seeds (number of seeds)",
+            "",
+            markdown_table(["method", *(f"task {t + 1}" for t in range(num_tasks))], rows),
+            "",
+        ]
     return "\n".join(out)
 
 
 def return_range(groups: dict, env: str, methods: list) -> tuple:
     """The lowest and highest episode_return of any update of any run of env and those methods."""
-    returns = [row["episode_return"] for m in methods for run in groups.get((env, m), []) for row in run.rows
-               if row.get("episode_return") is not None]
+    returns = [
+        row["episode_return"]
+        for m in methods
+        for run in groups.get((env, m), [])
+        for row in run.rows
+        if row.get("episode_return") is not None
+    ]
     if not returns or min(returns) == max(returns):  # nothing to map to [0, 1]
-        sys.exit(f"error: {env} cannot be normalized: " + (
-            f"every episode_return of its runs is {returns[0]:g}" if returns else "its runs have no finished episode"))
+        sys.exit(
+            f"error: {env} cannot be normalized: "
+            + (f"every episode_return of its runs is {returns[0]:g}" if returns else "its runs have no finished episode")
+        )
     return min(returns), max(returns)
 
 
 def normalized_scores(groups: dict, env: str, methods: list) -> tuple:
     """((lowest, highest) return, {method: per-seed mean normalized reward}) (see normalized_table)."""
     low, high = return_range(groups, env, methods)
-    return (low, high), {m: [float(np.mean((carried_returns(run.rows) - low) / (high - low)))
-                             for run in groups.get((env, m), [])] for m in methods}
+    return (low, high), {
+        m: [float(np.mean((carried_returns(run.rows) - low) / (high - low))) for run in groups.get((env, m), [])]
+        for m in methods
+    }
 
 
 def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
@@ -435,15 +489,27 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
         (low, high), scores = normalized_scores(groups, env, methods)
         seeds = {m: [run.seed for run in groups.get((env, m), [])] for m in methods}
         paired = {m: dict(zip(seeds[m], scores[m])) for m in methods}
-        out_rows.append([env, f"{low:.1f} to {high:.1f}", *(cell(scores[m], 3) for m in methods),
-                         *(p_text(compare(paired.get(ours, {}), paired[m]).p) for m in methods if m != ours)])
+        out_rows.append(
+            [
+                env,
+                f"{low:.1f} to {high:.1f}",
+                *(cell(scores[m], 3) for m in methods),
+                *(p_text(compare(paired.get(ours, {}), paired[m]).p) for m in methods if m != ours),
+            ]
+        )
     header = ["env", "return range", *methods, *(f"p {ours} vs {m}" for m in methods if m != ours)]
-    return "\n".join(["### Mean normalized reward: mean ± standard error over seeds (number of seeds)", "",
-                      markdown_table(header, out_rows), "",
-                      "Each update's mean episode return (an update without a finished episode carrying the last), "
-                      "mapped to [0, 1] by the lowest and highest such return of any update of any run of that env "
-                      "in this table, then averaged over the run's updates. p: two-sided, on those per-seed scores: a "
-                      f"{PAIRING_RULE}."])
+    return "\n".join(
+        [
+            "### Mean normalized reward: mean ± standard error over seeds (number of seeds)",
+            "",
+            markdown_table(header, out_rows),
+            "",
+            "Each update's mean episode return (an update without a finished episode carrying the last), "
+            "mapped to [0, 1] by the lowest and highest such return of any update of any run of that env "
+            "in this table, then averaged over the run's updates. p: two-sided, on those per-seed scores: a "
+            f"{PAIRING_RULE}.",
+        ]
+    )
 
 
 def common_seeds(by_value: dict) -> list:
@@ -493,16 +559,26 @@ def main() -> None:
     parser.add_argument("--include-incomplete", action="store_true", help="count runs that did not complete")
     parser.add_argument("--ours", default="trac", help="the method compared against the others")
     parser.add_argument("--baseline", default="adam", help="the method normalized improvement is relative to")
-    parser.add_argument("--method", action="append", default=[], metavar="NAME=FLAGS",
-                        help="a custom method of the sweep, to name its runs (repeatable)")
+    parser.add_argument(
+        "--method",
+        action="append",
+        default=[],
+        metavar="NAME=FLAGS",
+        help="a custom method of the sweep, to name its runs (repeatable)",
+    )
     parser.add_argument("--methods", help="only these methods, in this order: adam,trac,l2init-5,...")
     parser.add_argument("--seeds", help="only the runs of these seeds, e.g. 6-10 (a held-out check) or 1,3,8")
-    parser.add_argument("--normalized", action="store_true",
-                        help="also print the mean normalized reward (the paper's TRAC vs Mechanic table)")
-    parser.add_argument("--difference", action="store_true",
-                        help="also print --ours minus each other method, with a 95%% confidence interval")
-    parser.add_argument("--best-setting", metavar="METHOD",
-                        help="print only '<env> <value>' lines: the best value of METHOD's swept parameter per env")
+    parser.add_argument(
+        "--normalized", action="store_true", help="also print the mean normalized reward (the paper's TRAC vs Mechanic table)"
+    )
+    parser.add_argument(
+        "--difference", action="store_true", help="also print --ours minus each other method, with a 95%% confidence interval"
+    )
+    parser.add_argument(
+        "--best-setting",
+        metavar="METHOD",
+        help="print only '<env> <value>' lines: the best value of METHOD's swept parameter per env",
+    )
     args = parser.parse_args()
     if not args.scale > 0:
         sys.exit(f"error: --scale must be positive, got {args.scale}")
@@ -518,8 +594,10 @@ def main() -> None:
         for env in ordered_envs([run for run in runs if run.env in best]):
             value, mean, seeds = best[env]
             print(f"{env} {value:g}")
-            note(f"{env}: {args.best_setting} at {value:g} has the highest mean cumulative reward, {mean:.2f} on "
-                 f"seed(s) {', '.join(map(str, seeds))}, those that every value has")
+            note(
+                f"{env}: {args.best_setting} at {value:g} has the highest mean cumulative reward, {mean:.2f} on "
+                f"seed(s) {', '.join(map(str, seeds))}, those that every value has"
+            )
         return
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
     groups = group_runs(runs)

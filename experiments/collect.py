@@ -48,8 +48,10 @@ def plan(src_dir: str, dst_dir: str) -> tuple:
         if "--run-dir" in flags:
             flags[flags.index("--run-dir") + 1] = dst_dir
         files["sweep_command.json"] = json.dumps({"command": ["python", os.path.basename(command[1]), *flags]}).encode()
-    found = [read_bytes(os.path.join(dst_dir, name)) for name in ("summary.json", "metrics.jsonl.gz", "metrics.jsonl",
-                                                                   "checkpoint.pt", "sweep_command.json")]
+    found = [
+        read_bytes(os.path.join(dst_dir, name))
+        for name in ("summary.json", "metrics.jsonl.gz", "metrics.jsonl", "checkpoint.pt", "sweep_command.json")
+    ]
     if [read_bytes(os.path.join(dst_dir, name)) for name in files] == list(files.values()):
         return "unchanged", files
     return ("different" if any(data is not None for data in found) else "copy"), files
@@ -86,15 +88,19 @@ def main() -> int:
     different = [(src_dir, dst_dir) for src_dir, dst_dir, state, _ in plans if state == "different"]
     if different:
         more = f" (and {len(different) - 1} more)" if len(different) > 1 else ""
-        sys.exit(f"error: {different[0][1]} already holds another copy of a run than {different[0][0]}{more}: "
-                 "nothing copied; move it away to replace it")
+        sys.exit(
+            f"error: {different[0][1]} already holds another copy of a run than {different[0][0]}{more}: "
+            "nothing copied; move it away to replace it"
+        )
     for src_dir, dst_dir, state, files in plans:
         if state == "copy":
             write(dst_dir, files)
         counts["copied" if state == "copy" else state] += 1
-    print(f"collect: {counts['copied']} completed runs copied into {args.dst}; {counts['unchanged']} already there "
-          f"unchanged, {counts['already collected']} already collected and {counts['incomplete']} not completed, "
-          "left out")
+    print(
+        f"collect: {counts['copied']} completed runs copied into {args.dst}; {counts['unchanged']} already there "
+        f"unchanged, {counts['already collected']} already collected and {counts['incomplete']} not completed, "
+        "left out"
+    )
     return 0
 
 

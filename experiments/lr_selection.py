@@ -86,19 +86,59 @@ def cost_table(data: dict, envs: list) -> str:
         one = float(np.mean(trac_h)) if trac_h else math.nan
         seeds = len(common_seeds(data[env]["adam"]))
         total_runs, total_h, total_one = total_runs + len(adam_runs), total_h + adam_h, total_one + one
-        rows.append([env, str(len(data[env]["adam"])), str(seeds), str(len(adam_runs)), f"{adam_h:.2f}",
-                     f"{one:.3f} ({len(trac_h)})", f"{adam_h / one:.0f}", f"{adam_h / one / seeds:.1f}"])
-    rows.append(["all envs", "", "", str(total_runs), f"{total_h:.2f}", f"{total_one:.3f} (one an env)",
-                 f"{total_h / total_one:.0f}", ""])
-    text = ("Run-hours: the sum of summary.json's wall_time_s / 3600. One TRAC run: the mean over TRAC's runs of the env "
-            "(number of runs); for all envs, the sum of the three. Per seed: the sweep's hours over its seeds (the seeds every "
-            "lr has), against one TRAC run. The wall times come from shared 2-core machines running one or two runs at a "
-            "time (and other work), so they are rough.")
+        rows.append(
+            [
+                env,
+                str(len(data[env]["adam"])),
+                str(seeds),
+                str(len(adam_runs)),
+                f"{adam_h:.2f}",
+                f"{one:.3f} ({len(trac_h)})",
+                f"{adam_h / one:.0f}",
+                f"{adam_h / one / seeds:.1f}",
+            ]
+        )
+    rows.append(
+        [
+            "all envs",
+            "",
+            "",
+            str(total_runs),
+            f"{total_h:.2f}",
+            f"{total_one:.3f} (one an env)",
+            f"{total_h / total_one:.0f}",
+            "",
+        ]
+    )
+    text = (
+        "Run-hours: the sum of summary.json's wall_time_s / 3600. One TRAC run: the mean over TRAC's runs of the env "
+        "(number of runs); for all envs, the sum of the three. Per seed: the sweep's hours over its seeds (the seeds every "
+        "lr has), against one TRAC run. The wall times come from shared 2-core machines running one or two runs at a "
+        "time (and other work), so they are rough."
+    )
     if missing:
         text += f" {missing} run(s) have no wall_time_s and count 0 hours."
-    return "\n".join(["### Cost: Adam's lr sweep against one TRAC run", "",
-                      markdown_table(["env", "lrs", "seeds", "Adam runs", "Adam run-hours", "one TRAC run, hours (runs)",
-                                      "sweep / one TRAC run", "per seed: sweep / one TRAC run"], rows), "", text])
+    return "\n".join(
+        [
+            "### Cost: Adam's lr sweep against one TRAC run",
+            "",
+            markdown_table(
+                [
+                    "env",
+                    "lrs",
+                    "seeds",
+                    "Adam runs",
+                    "Adam run-hours",
+                    "one TRAC run, hours (runs)",
+                    "sweep / one TRAC run",
+                    "per seed: sweep / one TRAC run",
+                ],
+                rows,
+            ),
+            "",
+            text,
+        ]
+    )
 
 
 def leave_one_env_out_table(data: dict, envs: list, scale: float, decimals: int) -> str:
@@ -119,18 +159,40 @@ def leave_one_env_out_table(data: dict, envs: list, scale: float, decimals: int)
         picked = {s: adam[target][lr][s] for s in seeds}  # a pick rerun at more seeds is scored where the others are
         c = compare(picked, trac[target])
         paired = [trac[target][s] for s in seeds if s in trac[target]]
-        rows.append([target, f"{lr_text(lr)} ({', '.join(str(rank[env][lr]) for env in others)}; {mean_rank[lr]:g})",
-                     f"{lr_text(own)} (rank {rank[target][lr]} of {len(rank[target])})",
-                     cell(list(picked.values()), decimals), cell(paired, decimals),
-                     diff_text(c, decimals), p_text(c.p)])
-    return "\n".join([
-        "### Leave one env out: Adam's lr picked on the other envs, scored on the target", "",
-        markdown_table(["target env", "lr picked (its ranks on the other envs; mean rank)",
-                        "target's own best lr (the pick's rank there)", "Adam at the pick", "TRAC, same seeds",
-                        "Adam minus TRAC [95%]", "p"], rows), "",
-        "Rule: in each other env the lrs are ranked by their mean cumulative reward on the seeds every lr has (1 the "
-        "best); the pick is the lr with the lowest mean rank over the other envs, ties to the smaller lr. It is scored on the "
-        "target's seeds that every lr has. Cells: mean ± standard error (seeds); difference and p: paired t-test on those seeds."])
+        rows.append(
+            [
+                target,
+                f"{lr_text(lr)} ({', '.join(str(rank[env][lr]) for env in others)}; {mean_rank[lr]:g})",
+                f"{lr_text(own)} (rank {rank[target][lr]} of {len(rank[target])})",
+                cell(list(picked.values()), decimals),
+                cell(paired, decimals),
+                diff_text(c, decimals),
+                p_text(c.p),
+            ]
+        )
+    return "\n".join(
+        [
+            "### Leave one env out: Adam's lr picked on the other envs, scored on the target",
+            "",
+            markdown_table(
+                [
+                    "target env",
+                    "lr picked (its ranks on the other envs; mean rank)",
+                    "target's own best lr (the pick's rank there)",
+                    "Adam at the pick",
+                    "TRAC, same seeds",
+                    "Adam minus TRAC [95%]",
+                    "p",
+                ],
+                rows,
+            ),
+            "",
+            "Rule: in each other env the lrs are ranked by their mean cumulative reward on the seeds every lr has (1 "
+            "the best); the pick is the lr with the lowest mean rank over the other envs, ties to the smaller lr. It is "
+            "scored on the target's seeds that every lr has. Cells: mean ± standard error (seeds); difference and p: "
+            "paired t-test on those seeds.",
+        ]
+    )
 
 
 def seed_split_table(data: dict, envs: list, scale: float, decimals: int) -> str:
@@ -152,22 +214,42 @@ def seed_split_table(data: dict, envs: list, scale: float, decimals: int) -> str
         splits_seen.add((len(seeds), len(differences)))
         own = best_value(adam, seeds)
         in_sample = np.mean([adam[own][s] - trac[s] for s in seeds])
-        rows.append([env, str(len(differences)), ", ".join(f"{lr_text(lr)}: {n}" for lr, n in sorted(picks.items(), reverse=True)),
-                     f"{np.mean(picked):.{decimals}f} [{min(picked):.{decimals}f}, {max(picked):.{decimals}f}]",
-                     f"{np.mean(differences):+.{decimals}f} [{min(differences):+.{decimals}f}, {max(differences):+.{decimals}f}]",
-                     f"{sum(d > 0 for d in differences)} of {len(differences)}",
-                     f"{lr_text(own)}: {in_sample:+.{decimals}f}"])
+        rows.append(
+            [
+                env,
+                str(len(differences)),
+                ", ".join(f"{lr_text(lr)}: {n}" for lr, n in sorted(picks.items(), reverse=True)),
+                f"{np.mean(picked):.{decimals}f} [{min(picked):.{decimals}f}, {max(picked):.{decimals}f}]",
+                f"{np.mean(differences):+.{decimals}f} [{min(differences):+.{decimals}f}, {max(differences):+.{decimals}f}]",
+                f"{sum(d > 0 for d in differences)} of {len(differences)}",
+                f"{lr_text(own)}: {in_sample:+.{decimals}f}",
+            ]
+        )
     sizes = "; ".join(f"{n} seeds, {k} splits" for n, k in sorted(splits_seen))
-    return "\n".join([
-        f"### Seed splits: Adam's lr picked on {PICK_SEEDS} seeds, scored on the others", "",
-        markdown_table(["env", "splits", "lr picked: how often", "picked lr's score on the scoring seeds, mean [min, max]",
-                        "minus TRAC on those seeds, mean [min, max]", "splits with Adam ahead",
-                        "in-sample: best lr on all seeds, minus TRAC"], rows), "",
-        f"Every split of the seeds that every lr and TRAC have ({sizes}) into {PICK_SEEDS} picking seeds and the rest "
-        "as scoring seeds. The pick: the lr with the highest mean cumulative reward on the picking seeds (ties to the "
-        "smaller lr). Score: its mean on the scoring seeds; minus TRAC: the mean over the scoring seeds of Adam minus "
-        "TRAC at each seed. Mean, min and max over the splits; the splits share seeds, so they are not independent "
-        "and no p is given. Last column: the lr picked on all the seeds and scored on the same seeds, for contrast."])
+    return "\n".join(
+        [
+            f"### Seed splits: Adam's lr picked on {PICK_SEEDS} seeds, scored on the others",
+            "",
+            markdown_table(
+                [
+                    "env",
+                    "splits",
+                    "lr picked: how often",
+                    "picked lr's score on the scoring seeds, mean [min, max]",
+                    "minus TRAC on those seeds, mean [min, max]",
+                    "splits with Adam ahead",
+                    "in-sample: best lr on all seeds, minus TRAC",
+                ],
+                rows,
+            ),
+            "",
+            f"Every split of the seeds that every lr and TRAC have ({sizes}) into {PICK_SEEDS} picking seeds and the rest "
+            "as scoring seeds. The pick: the lr with the highest mean cumulative reward on the picking seeds (ties to the "
+            "smaller lr). Score: its mean on the scoring seeds; minus TRAC: the mean over the scoring seeds of Adam minus "
+            "TRAC at each seed. Mean, min and max over the splits; the splits share seeds, so they are not independent "
+            "and no p is given. Last column: the lr picked on all the seeds and scored on the same seeds, for contrast.",
+        ]
+    )
 
 
 def random_lr_table(data: dict, envs: list, scale: float, decimals: int) -> str:
@@ -179,14 +261,27 @@ def random_lr_table(data: dict, envs: list, scale: float, decimals: int) -> str:
         averaged = {s: float(np.mean([adam[lr][s] for lr in adam])) for s in seeds}
         c = compare(averaged, trac)
         paired = [trac[s] for s in seeds if s in trac]
-        rows.append([env, str(len(adam)), cell(list(averaged.values()), decimals), cell(paired, decimals),
-                     diff_text(c, decimals), p_text(c.p)])
-    return "\n".join([
-        "### An lr drawn uniformly from the grid", "",
-        markdown_table(["env", "lrs", "Adam, mean over lrs", "TRAC, same seeds", "Adam minus TRAC [95%]", "p"], rows), "",
-        "Per seed, the mean over the grid's lrs of Adam's cumulative reward (the seeds every lr has): its mean ± standard "
-        "error over seeds is the expected score of an lr drawn uniformly from the grid. Minus TRAC: paired t-test over "
-        "the seeds of that per-seed mean minus TRAC's run at the seed."])
+        rows.append(
+            [
+                env,
+                str(len(adam)),
+                cell(list(averaged.values()), decimals),
+                cell(paired, decimals),
+                diff_text(c, decimals),
+                p_text(c.p),
+            ]
+        )
+    return "\n".join(
+        [
+            "### An lr drawn uniformly from the grid",
+            "",
+            markdown_table(["env", "lrs", "Adam, mean over lrs", "TRAC, same seeds", "Adam minus TRAC [95%]", "p"], rows),
+            "",
+            "Per seed, the mean over the grid's lrs of Adam's cumulative reward (the seeds every lr has): its mean ± standard "
+            "error over seeds is the expected score of an lr drawn uniformly from the grid. Minus TRAC: paired t-test over "
+            "the seeds of that per-seed mean minus TRAC's run at the seed.",
+        ]
+    )
 
 
 def main() -> None:
@@ -202,14 +297,22 @@ def main() -> None:
         sys.exit("error: no env under " + ", ".join(args.roots) + " has both Adam's lr sweep and TRAC")
     envs = ordered_envs([run for d in data.values() for run in d["trac"].values()])
     for env in envs:
-        note(f"{env}: Adam at lr {', '.join(lr_text(lr) for lr in sorted(data[env]['adam'], reverse=True))}; "
-             f"seeds every lr has: {', '.join(map(str, common_seeds(data[env]['adam'])))}; "
-             f"TRAC seeds {', '.join(map(str, sorted(data[env]['trac'])))}")
+        note(
+            f"{env}: Adam at lr {', '.join(lr_text(lr) for lr in sorted(data[env]['adam'], reverse=True))}; "
+            f"seeds every lr has: {', '.join(map(str, common_seeds(data[env]['adam'])))}; "
+            f"TRAC seeds {', '.join(map(str, sorted(data[env]['trac'])))}"
+        )
     unit = f"cumulative reward / {args.scale:g}"
-    print("\n\n".join([cost_table(data, envs),
-                       leave_one_env_out_table(data, envs, args.scale, args.decimals) + f" Numbers: {unit}.",
-                       seed_split_table(data, envs, args.scale, args.decimals) + f" Numbers: {unit}.",
-                       random_lr_table(data, envs, args.scale, args.decimals) + f" Numbers: {unit}."]))
+    print(
+        "\n\n".join(
+            [
+                cost_table(data, envs),
+                leave_one_env_out_table(data, envs, args.scale, args.decimals) + f" Numbers: {unit}.",
+                seed_split_table(data, envs, args.scale, args.decimals) + f" Numbers: {unit}.",
+                random_lr_table(data, envs, args.scale, args.decimals) + f" Numbers: {unit}.",
+            ]
+        )
+    )
 
 
 if __name__ == "__main__":

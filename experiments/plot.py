@@ -40,8 +40,11 @@ from sweep import METHOD_PARAMETERS, METHODS, parse_method_specs, swept_paramete
 # A table method has one colour in every figure: its place in the table picks it from a qualitative
 # palette (trac_layernorm black, not a pale trac blue that its band would hide). The table must stay
 # shorter than the palette, so that no two table methods share one.
-PALETTE = [plt.get_cmap("tab20")(i) for i in (6, 0, 4, 2, 8, 10, 12, 14, 16, 18)] + [(0.0, 0.0, 0.0, 1.0)] + [
-    plt.get_cmap("tab20")(i) for i in (3, 5, 7, 9, 11, 13, 15, 17, 19)]
+PALETTE = (
+    [plt.get_cmap("tab20")(i) for i in (6, 0, 4, 2, 8, 10, 12, 14, 16, 18)]
+    + [(0.0, 0.0, 0.0, 1.0)]
+    + [plt.get_cmap("tab20")(i) for i in (3, 5, 7, 9, 11, 13, 15, 17, 19)]
+)
 # For the other methods of a figure when the palette's free colours run out (an l2init or adamw sweep).
 SPARE_COLOURS = [plt.get_cmap(name)(i) for name in ("tab20b", "tab20c") for i in range(20)]
 
@@ -117,8 +120,9 @@ def draw_task_boundaries(ax, groups: dict, env: str, methods: list) -> None:
         ax.axvline(start - 0.5, color="grey", linewidth=0.6, linestyle=":")
     ends = starts[1:] + [rows[-1]["update"] + 1]
     top = ax.secondary_xaxis("top")
-    top.set_xticks([(a + b) / 2 for a, b in zip(starts, ends)], [f"task {i + 1}" for i in range(len(starts))],
-                   fontsize="x-small")
+    top.set_xticks(
+        [(a + b) / 2 for a, b in zip(starts, ends)], [f"task {i + 1}" for i in range(len(starts))], fontsize="x-small"
+    )
     top.tick_params(length=0)
 
 
@@ -133,7 +137,7 @@ def panels(num_envs: int, title: str, width: float = 5.5):
 
 
 def seeds_label(method: str, groups: dict, envs: list) -> str:
-    """"trac (n=3)", or "trac (n=3/2/–)" left to right over the panels when the seed counts differ."""
+    """ "trac (n=3)", or "trac (n=3/2/–)" left to right over the panels when the seed counts differ."""
     counts = [str(len(groups[(env, method)])) if (env, method) in groups else "–" for env in envs]
     return f"{method} (n={counts[0] if len(set(counts)) == 1 else '/'.join(counts)})"
 
@@ -149,8 +153,16 @@ def save_with_legend(figure, axes: list, envs: list, methods: list, groups: dict
     handles, labels = [lines[method] for method in shown], [seeds_label(method, groups, envs) for method in shown]
     columns = max(1, min(len(labels), 6))
     legend_rows = math.ceil(len(labels) / columns) + 1  # and the title's
-    figure.legend(handles, labels, loc="lower center", ncol=columns, fontsize="small", frameon=False,
-                  title=LEGEND_TITLE, title_fontsize="small")
+    figure.legend(
+        handles,
+        labels,
+        loc="lower center",
+        ncol=columns,
+        fontsize="small",
+        frameon=False,
+        title=LEGEND_TITLE,
+        title_fontsize="small",
+    )
     # Keep the legend's strip free: about 0.25 inch a row of small text plus a margin, as a fraction of the height.
     figure.tight_layout(rect=(0, (0.25 * legend_rows + 0.1) / figure.get_figheight(), 1, 1))
     figure.savefig(path, dpi=110)
@@ -179,8 +191,10 @@ def plot_scale(groups: dict, envs: list, methods: list, path: str) -> bool:
     for ax, env in zip(axes, envs):
         for method in [m for m in methods if (env, m) in groups]:
             runs = groups[(env, method)]
-            curves = [np.array([np.nan if row.get("scale") is None else row["scale"] for row in run.rows], dtype=float)
-                      for run in runs]
+            curves = [
+                np.array([np.nan if row.get("scale") is None else row["scale"] for row in run.rows], dtype=float)
+                for run in runs
+            ]
             if all(np.isnan(c).all() for c in curves):
                 continue
             mean, _ = mean_and_se(curves)  # NaN where no seed has S yet (warm start)
@@ -202,8 +216,11 @@ def plot_bars(groups: dict, envs: list, methods: list, score: str, path: str) ->
     """One bar per method and env: the mean over seeds of the cumulative reward or of the mean
     normalized reward (aggregate.py --normalized), with the standard error as error bar."""
     # Wider panels for a sweep's many bars, so that their labels do not overlap.
-    figure, axes = panels(len(envs), ("Mean normalized reward" if score == "normalized" else "Cumulative reward")
-                          + ", mean ± SE over seeds (n = seeds)", width=max(5.5, 0.6 * len(methods)))
+    figure, axes = panels(
+        len(envs),
+        ("Mean normalized reward" if score == "normalized" else "Cumulative reward") + ", mean ± SE over seeds (n = seeds)",
+        width=max(5.5, 0.6 * len(methods)),
+    )
     for ax, env in zip(axes, envs):
         present = [m for m in methods if (env, m) in groups]
         if score == "normalized":
@@ -216,10 +233,15 @@ def plot_bars(groups: dict, envs: list, methods: list, score: str, path: str) ->
         colours = [method_colour(settings[m][0] if settings[m] else m, methods) for m in present]
         ax.bar(range(len(present)), means, yerr=errors, capsize=3, color=colours)
         slanted = len(present) > 4
-        labels = [f"{settings[m][1] if settings[m] else m}{' ' if slanted else chr(10)}(n={len(values[m])})"
-                  for m in present]
-        ax.set_xticks(range(len(present)), labels, fontsize="small", rotation=45 if slanted else 0,
-                      ha="right" if slanted else "center", rotation_mode="anchor")
+        labels = [f"{settings[m][1] if settings[m] else m}{' ' if slanted else chr(10)}(n={len(values[m])})" for m in present]
+        ax.set_xticks(
+            range(len(present)),
+            labels,
+            fontsize="small",
+            rotation=45 if slanted else 0,
+            ha="right" if slanted else "center",
+            rotation_mode="anchor",
+        )
         ax.set(title=env, ylabel="normalized reward" if score == "normalized" else "cumulative reward")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
@@ -235,8 +257,13 @@ def main() -> None:
     parser.add_argument("--out", default=DEFAULT_OUT, help=f"folder for the figures (default {DEFAULT_OUT}, ignored by git)")
     parser.add_argument("--smooth", type=int, default=10, help="moving-average window in updates (1: none)")
     parser.add_argument("--include-incomplete", action="store_true", help="plot runs that did not complete too")
-    parser.add_argument("--method", action="append", default=[], metavar="NAME=FLAGS",
-                        help="a custom method of the sweep, to name its runs (repeatable)")
+    parser.add_argument(
+        "--method",
+        action="append",
+        default=[],
+        metavar="NAME=FLAGS",
+        help="a custom method of the sweep, to name its runs (repeatable)",
+    )
     parser.add_argument("--methods", help="only these methods, in this order: adam,trac,l2init-5,...")
     parser.add_argument("--name", default="", help="prefix of the files' names, for one figure per claim")
     parser.add_argument("--bars", choices=("cumulative", "normalized"), help="a bar chart of this score instead")

@@ -34,8 +34,13 @@ REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # without a default (learning_rate) must be given when a method uses it, and its runs always carry the
 # value: adam_lr-0.001. A list value names its runs with + for its commas: trac_betas-0.9+0.99+0.999.
 TRAC_BETAS = "0.9,0.99,0.999,0.9999,0.99999,0.999999"  # the scripts' --trac-betas default
-METHOD_PARAMETERS = {"l2_init_coef": 1.0, "weight_decay": 0.01, "learning_rate": None, "trac_eps": 1e-8,
-                     "trac_betas": TRAC_BETAS}
+METHOD_PARAMETERS = {
+    "l2_init_coef": 1.0,
+    "weight_decay": 0.01,
+    "learning_rate": None,
+    "trac_eps": 1e-8,
+    "trac_betas": TRAC_BETAS,
+}
 # New methods go at the end: a method's place in the table is its column and its colour in the plots.
 METHODS = {
     "adam": "--optimizer adam",
@@ -92,8 +97,15 @@ def arg_defaults(script: str) -> dict:
 
 COMMAND_FILE = "sweep_command.json"  # the script and flags that started the run, recorded by the sweep
 # What a run that is started over must not find: the scripts refuse a dir that holds a run.
-STALE_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt", "metrics.jsonl.tmp", "summary.json.tmp",
-               "checkpoint.pt.tmp", COMMAND_FILE)
+STALE_FILES = (
+    "metrics.jsonl",
+    "summary.json",
+    "checkpoint.pt",
+    "metrics.jsonl.tmp",
+    "summary.json.tmp",
+    "checkpoint.pt.tmp",
+    COMMAND_FILE,
+)
 
 
 def fail(message: str) -> None:
@@ -122,7 +134,7 @@ def parse_flags(flags: list) -> dict:
         end = i + 1  # past the values that follow the flag
         while not has_value and end < len(flags) and not flags[end].startswith("--"):
             end += 1
-        following = flags[i + 1:end]
+        following = flags[i + 1 : end]
         if following:
             value = following[0] if len(following) == 1 else following
         elif not has_value:
@@ -180,13 +192,18 @@ def method_of(run_args: dict, script: str, custom: dict = None) -> str:
         filled = [arg for arg, written in settings.items() if placeholder(str(written))]
         if any(arg not in defaults for arg in filled):
             continue  # a parameter this script has no default for (a fork's script): nothing to tell it by
-        if all(value(arg) != normalized(defaults[arg]) if arg in filled else value(arg) == normalized(written)
-               for arg, written in settings.items()):
+        if all(
+            value(arg) != normalized(defaults[arg]) if arg in filled else value(arg) == normalized(written)
+            for arg, written in settings.items()
+        ):
             if filled and value(filled[0]) != METHOD_PARAMETERS[filled[0]]:
                 return f"{name}-{value_label(value(filled[0]))}"
             return name
-    off_default = [f"{arg}={'+'.join(map(str, run_args[arg])) if isinstance(run_args[arg], list) else run_args[arg]}"
-                   for arg, default in defaults.items() if value(arg) != normalized(default)]
+    off_default = [
+        f"{arg}={'+'.join(map(str, run_args[arg])) if isinstance(run_args[arg], list) else run_args[arg]}"
+        for arg, default in defaults.items()
+        if value(arg) != normalized(default)
+    ]
     return "+".join([str(run_args.get("optimizer")), *off_default])
 
 
@@ -285,14 +302,26 @@ def plan_run(python, script, env, method, seed, out, extra, custom, parameters) 
     grid_set = {"env_id", "games", "seed", "run_dir", "resume", *parse_flags(flags)}
     clash = [name for name in extra_args if name in grid_set]
     if clash:
-        fail(f"--{clash[0].replace('_', '-')} after -- is set by the grid itself (method {method} sets "
-             f"{shlex.join(flags) or 'no flag'}; --envs, --seeds and --out set the env, seed and run dir): drop it")
+        fail(
+            f"--{clash[0].replace('_', '-')} after -- is set by the grid itself (method {method} sets "
+            f"{shlex.join(flags) or 'no flag'}; --envs, --seeds and --out set the env, seed and run dir): drop it"
+        )
     label_args = {**parse_flags(flags), **extra_args, ("games" if atari else "env_id"): env_flag_value}
     method_name = method_of(label_args, script, custom)
     name = f"{env_label(label_args)}/{method_name}/seed{seed}"
     run_dir = os.path.join(out, name)
-    start = [python, script, "--games" if atari else "--env-id", env_flag_value, *flags,
-             "--seed", str(seed), "--run-dir", run_dir, *extra]
+    start = [
+        python,
+        script,
+        "--games" if atari else "--env-id",
+        env_flag_value,
+        *flags,
+        "--seed",
+        str(seed),
+        "--run-dir",
+        run_dir,
+        *extra,
+    ]
     # --resume takes every flag from the checkpoint except --cuda.
     resume = [python, script, "--resume", run_dir, *[f for f in extra if f in ("--cuda", "--no-cuda")]]
     return Run(name, env_label(label_args), method_name, seed, run_dir, start, resume)
@@ -436,8 +465,11 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
         eta = ""
         if durations and (pending or running):
             eta = f", ETA ~{duration(sum(durations) / len(durations) * (len(pending) + len(running)) / workers)}"
-        print(f"[{time.strftime('%H:%M:%S')}] {event:<8} {run.name}{note} | {done}/{total} done, "
-              f"{len(running)} running, {failed} failed{eta}", flush=True)
+        print(
+            f"[{time.strftime('%H:%M:%S')}] {event:<8} {run.name}{note} | {done}/{total} done, "
+            f"{len(running)} running, {failed} failed{eta}",
+            flush=True,
+        )
 
     def step():
         """Start runs in the free workers, wait a moment, then forward signals and collect finished runs."""
@@ -471,8 +503,9 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
                 log.flush()
                 # Its own session: a Ctrl-C at the terminal reaches the sweep alone, which forwards
                 # exactly one SIGINT per Ctrl-C (two would stop a run before it saved a checkpoint).
-                process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                           env=env, start_new_session=True)
+                process = subprocess.Popen(
+                    command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+                )
             # On Linux a new session is also a scheduler autogroup of its own, which the sweep's `nice` does
             # not reach: give it the sweep's niceness, so that `nice -n 19 sweep.py` still yields the CPU.
             try:
@@ -506,8 +539,7 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
                 report("stopped", run, f" ({log_tail(run.run_dir + '.log', lines=1)})")
             else:
                 failed += 1
-                report("FAILED", run, f" (exit {process.returncode}: {log_tail(run.run_dir + '.log')}; "
-                                      f"log {run.run_dir}.log)")
+                report("FAILED", run, f" (exit {process.returncode}: {log_tail(run.run_dir + '.log')}; log {run.run_dir}.log)")
 
     try:
         while running or (pending and not interrupts):
@@ -518,8 +550,11 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
             process.send_signal(signal.SIGINT)
         raise
     left = len(pending) + interrupted
-    print(f"sweep: {done}/{total} done, {failed} failed, {left} left"
-          + (" (run the same command again to continue)" if left else ""), flush=True)
+    print(
+        f"sweep: {done}/{total} done, {failed} failed, {left} left"
+        + (" (run the same command again to continue)" if left else ""),
+        flush=True,
+    )
     return 130 if interrupts else (1 if failed else 0)
 
 
@@ -527,21 +562,33 @@ def split_off_extra(argv: list) -> tuple:
     """(the tool's own arguments, the flags after "--" that go to every run)."""
     if "--" not in argv:
         return argv, []
-    return argv[: argv.index("--")], argv[argv.index("--") + 1:]
+    return argv[: argv.index("--")], argv[argv.index("--") + 1 :]
 
 
 def add_grid_arguments(parser: argparse.ArgumentParser, out_help: str) -> None:
     """The flags that define a grid, shared with wandb_sweep.py."""
-    parser.add_argument("--script", required=True, help="ppo_control_lifelong.py, ppo_procgen_lifelong.py or ppo_atari_lifelong.py")
-    parser.add_argument("--envs", "--games", dest="envs", required=True, help="comma-separated env ids (Atari: game sets or Game+Game lists)")
-    parser.add_argument("--methods", nargs="+", default=["adam,trac"],
-                        help=f"comma-separated names from: {', '.join(METHODS)}; or a custom 'name=--flag value ...' per item")
+    parser.add_argument(
+        "--script", required=True, help="ppo_control_lifelong.py, ppo_procgen_lifelong.py or ppo_atari_lifelong.py"
+    )
+    parser.add_argument(
+        "--envs", "--games", dest="envs", required=True, help="comma-separated env ids (Atari: game sets or Game+Game lists)"
+    )
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=["adam,trac"],
+        help=f"comma-separated names from: {', '.join(METHODS)}; or a custom 'name=--flag value ...' per item",
+    )
     parser.add_argument("--seeds", default="1", help="e.g. 1-5 or 1,3,8")
     parser.add_argument("--out", default="runs/sweep", help=out_help)
     for arg, default in METHOD_PARAMETERS.items():
-        parser.add_argument("--" + arg.replace("_", "-"), type=parameter_type(arg), default=default,
-                            help=f"{{{arg}}} in a method's flags "
-                                 + (f"(default {default})" if default is not None else "(no default: a method that uses it needs it)"))
+        parser.add_argument(
+            "--" + arg.replace("_", "-"),
+            type=parameter_type(arg),
+            default=default,
+            help=f"{{{arg}}} in a method's flags "
+            + (f"(default {default})" if default is not None else "(no default: a method that uses it needs it)"),
+        )
 
 
 def parse_grid(args: argparse.Namespace) -> tuple:
@@ -576,15 +623,22 @@ def main() -> int:
     parser.add_argument("--threads-per-run", type=int, default=1, help="OMP/MKL threads of each run")
     parser.add_argument("--python", default=sys.executable, help="the interpreter that runs the script")
     parser.add_argument("--dry-run", action="store_true", help="print each run's command and state; run nothing")
-    parser.add_argument("--rerun-changed", action="store_true",
-                        help="start over the runs the sweep had started with other flags (otherwise refused)")
+    parser.add_argument(
+        "--rerun-changed",
+        action="store_true",
+        help="start over the runs the sweep had started with other flags (otherwise refused)",
+    )
     args = parser.parse_args(argv)
     if args.workers < 1 or args.threads_per_run < 1:
         fail("--workers and --threads-per-run must be at least 1")
     script, envs, methods, custom, seeds, parameters = parse_grid(args)
     # Seeds outermost: the first results to come in cover every env and method.
-    runs = [plan_run(args.python, script, env, method, seed, args.out, extra, custom, parameters)
-            for seed in seeds for env in envs for method in methods]
+    runs = [
+        plan_run(args.python, script, env, method, seed, args.out, extra, custom, parameters)
+        for seed in seeds
+        for env in envs
+        for method in methods
+    ]
     if len({run.name for run in runs}) != len(runs):
         fail("two methods of the grid have the same flags; drop one")
     check_script_has_flags(script, methods, custom, parameters)
@@ -593,8 +647,10 @@ def main() -> int:
     changed = [run.name for run, state, _ in states if state == "changed"]
     if changed and not args.rerun_changed:
         named = ", ".join(changed[:5]) + (f" and {len(changed) - 5} more" if len(changed) > 5 else "")
-        fail(f"{len(changed)} run(s) of this grid were started with other flags ({named}; see their "
-             f"{COMMAND_FILE}): pass --rerun-changed to start them over, or pick another --out")
+        fail(
+            f"{len(changed)} run(s) of this grid were started with other flags ({named}; see their "
+            f"{COMMAND_FILE}): pass --rerun-changed to start them over, or pick another --out"
+        )
     if args.dry_run:
         for run, state, problem in states:
             if state == "completed":
@@ -610,9 +666,12 @@ def main() -> int:
             print(f"error: {problem}; move it away or pick another --out", file=sys.stderr)
     todo = [(run, state) for run, state, _ in states if state in ("start", "resume", "changed")]
     counts = {s: sum(state == s for _, state, _ in states) for s in ("completed", "resume", "start", "conflict", "changed")}
-    print(f"sweep: {len(runs)} runs: {counts['completed']} completed (skipped), {counts['resume']} to resume, "
-          f"{counts['start'] + counts['changed']} to start, {counts['conflict']} in conflict"
-          + (f"; {min(args.workers, len(todo))} at a time, output in <run dir>.log" if todo else ""), flush=True)
+    print(
+        f"sweep: {len(runs)} runs: {counts['completed']} completed (skipped), {counts['resume']} to resume, "
+        f"{counts['start'] + counts['changed']} to start, {counts['conflict']} in conflict"
+        + (f"; {min(args.workers, len(todo))} at a time, output in <run dir>.log" if todo else ""),
+        flush=True,
+    )
     code = run_pool(todo, args.workers, worker_env(args.threads_per_run), len(runs), counts["completed"])
     return code or (1 if counts["conflict"] else 0)
 

@@ -62,8 +62,9 @@ def main() -> int:
     check_script_has_flags(script, [args.method], custom, parameters)
     tracking = ["--track", "--wandb-project-name", args.project]
     tracking += ["--wandb-entity", args.entity] if args.entity else []
-    run = plan_run(args.python, script, args.env, args.method, args.seed, args.out,
-                   shlex.split(args.extra) + tracking, custom, parameters)
+    run = plan_run(
+        args.python, script, args.env, args.method, args.seed, args.out, shlex.split(args.extra) + tracking, custom, parameters
+    )
     state, problem = run_state(run, custom)
     command = run.resume_command if state == "resume" else run.start_command
     if state in ("conflict", "changed"):

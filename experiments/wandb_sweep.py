@@ -21,8 +21,7 @@ from sweep import REPO_ROOT, add_grid_arguments, check_script_has_flags, fail, p
 PROGRAM = "experiments/wandb_run.py"
 
 
-def sweep_config(script, envs, methods, custom, seeds, out, parameters, extra, project, entity, name,
-                 interpreter) -> dict:
+def sweep_config(script, envs, methods, custom, seeds, out, parameters, extra, project, entity, name, interpreter) -> dict:
     parameters = {
         "script": {"value": script},
         "env": {"values": envs},
@@ -55,7 +54,7 @@ def to_yaml(config: dict) -> str:
         elif key == "parameters":
             lines.append("parameters:")
             for name, spec in value.items():
-                (kind, setting), = spec.items()
+                ((kind, setting),) = spec.items()
                 text = "[" + ", ".join(map(json.dumps, setting)) + "]" if kind == "values" else json.dumps(setting)
                 lines += [f"  {name}:", f"    {kind}: {text}"]
         else:
@@ -70,23 +69,42 @@ def main() -> int:
     parser.add_argument("--project", default="trac-lifelong", help="the W&B project")
     parser.add_argument("--entity", default=None, help="the W&B entity (team)")
     parser.add_argument("--name", default=None, help="the sweep's name (default: script, envs and methods)")
-    parser.add_argument("--interpreter", default="${interpreter}", help="python for the agent to use (default: python on PATH)")
+    parser.add_argument(
+        "--interpreter", default="${interpreter}", help="python for the agent to use (default: python on PATH)"
+    )
     parser.add_argument("--config", default="sweep.yaml", help="the file to write")
     args = parser.parse_args(argv)
     script, envs, methods, custom, seeds, parameters = parse_grid(args)
     check_script_has_flags(script, methods, custom, parameters)
-    names = {plan_run("python", script, env, method, 1, args.out, extra, custom, parameters).name
-             for env in envs for method in methods}
+    names = {
+        plan_run("python", script, env, method, 1, args.out, extra, custom, parameters).name
+        for env in envs
+        for method in methods
+    }
     if len(names) != len(envs) * len(methods):
         fail("two methods of the grid have the same flags; drop one")
     name = args.name or f"{suite_of(script)}: {','.join(envs)} x {','.join(methods)}"
-    config = sweep_config(args.script, envs, methods, custom, seeds, args.out, parameters, extra,
-                          args.project, args.entity, name, args.interpreter)
+    config = sweep_config(
+        args.script,
+        envs,
+        methods,
+        custom,
+        seeds,
+        args.out,
+        parameters,
+        extra,
+        args.project,
+        args.entity,
+        name,
+        args.interpreter,
+    )
     with open(args.config, "w") as f:
         f.write(f"# written by: python experiments/wandb_sweep.py {shlex.join(sys.argv[1:])}\n" + to_yaml(config))
     runs = len(envs) * len(methods) * len(seeds)
-    print(f"wrote {args.config}: {runs} runs. Next: wandb sweep {args.config}; then, on each machine, "
-          f"from the repo root ({REPO_ROOT}): wandb agent <sweep id>")
+    print(
+        f"wrote {args.config}: {runs} runs. Next: wandb sweep {args.config}; then, on each machine, "
+        f"from the repo root ({REPO_ROOT}): wandb agent <sweep id>"
+    )
     return 0
 
 

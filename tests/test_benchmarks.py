@@ -43,22 +43,32 @@ def test_step_benchmark_rejects_a_non_positive_count_before_timing():
 
 
 def test_gpu_check_runs_end_to_end_on_the_cpu_with_quick():
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "gpu_check.py"), "--quick"],
-                          capture_output=True, text=True, timeout=900)
+    done = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmarks", "gpu_check.py"), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    block = done.stdout[done.stdout.index("### GPU check: CPU"):]
+    block = done.stdout[done.stdout.index("### GPU check: CPU") :]
     assert re.search(r"`tests/test_trac.py` on cpu: \d+ passed", block)
     assert re.search(r"^\| control \| 68,997 \| \d+\.\d+ \|", block, re.M)
-    rows = re.findall(r"^\| (ppo_\w+\.py) \| (adam|trac) \| 32 \| ([\d,]+) \| - \| (\d+)% \| (\d+)% \| (\d+)% \|$", block, re.M)
+    rows = re.findall(
+        r"^\| (ppo_\w+\.py) \| (adam|trac) \| 32 \| ([\d,]+) \| - \| (\d+)% \| (\d+)% \| (\d+)% \|$", block, re.M
+    )
     assert [(script, optimizer) for script, optimizer, *_ in rows] == [
-        ("ppo_procgen_lifelong.py", "adam"), ("ppo_procgen_lifelong.py", "trac"),
-        ("ppo_atari_lifelong.py", "adam"), ("ppo_atari_lifelong.py", "trac")]
+        ("ppo_procgen_lifelong.py", "adam"),
+        ("ppo_procgen_lifelong.py", "trac"),
+        ("ppo_atari_lifelong.py", "adam"),
+        ("ppo_atari_lifelong.py", "trac"),
+    ]
     for *_, sps, env, inference, update in rows:
         assert int(sps.replace(",", "")) > 0 and 97 <= int(env) + int(inference) + int(update) <= 103
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the message for machines without a GPU; a GPU runs the full check")
 def test_gpu_check_refuses_without_a_gpu():
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "gpu_check.py")], capture_output=True,
-                          text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmarks", "gpu_check.py")], capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 2 and "torch sees no CUDA device; use --quick" in done.stderr

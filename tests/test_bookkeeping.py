@@ -28,13 +28,50 @@ BLOCK_START = "# Run bookkeeping: run dir, metrics, checkpoint, resume, signals,
 BLOCK_END = "# End of the run bookkeeping."
 # Tiny runs of 2 tasks x 3 updates each.
 TINY = {
-    "ppo_control_lifelong.py": ["--env-id", "CartPole-v1", "--num-tasks", "2", "--updates-per-task", "3",
-                                "--max-episode-steps", "20"],
-    "ppo_procgen_lifelong.py": ["--env-id", "chaser", "--num-envs", "2", "--num-steps", "16", "--num-minibatches", "2",
-                                "--steps-per-task", "96", "--num-tasks", "2"],
-    "ppo_atari_lifelong.py": ["--games", "UpNDown,Galaxian", "--num-tasks", "2", "--num-envs", "2", "--num-steps", "16",
-                              "--num-minibatches", "2", "--update-epochs", "1", "--steps-per-task", "96",
-                              "--max-episode-frames", "64", "--preprocessing", "deepmind"],
+    "ppo_control_lifelong.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-tasks",
+        "2",
+        "--updates-per-task",
+        "3",
+        "--max-episode-steps",
+        "20",
+    ],
+    "ppo_procgen_lifelong.py": [
+        "--env-id",
+        "chaser",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "16",
+        "--num-minibatches",
+        "2",
+        "--steps-per-task",
+        "96",
+        "--num-tasks",
+        "2",
+    ],
+    "ppo_atari_lifelong.py": [
+        "--games",
+        "UpNDown,Galaxian",
+        "--num-tasks",
+        "2",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "16",
+        "--num-minibatches",
+        "2",
+        "--update-epochs",
+        "1",
+        "--steps-per-task",
+        "96",
+        "--max-episode-frames",
+        "64",
+        "--preprocessing",
+        "deepmind",
+    ],
 }
 UPDATES = 6
 # Flags of a size no machine here holds: a million envs (a task long enough for their batch).
@@ -55,8 +92,9 @@ def command(script, *flags):
 
 
 def start(script, *flags, cwd=REPO, env=ENV):
-    return subprocess.Popen(command(script, *flags), cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        command(script, *flags), cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def run_ok(script, *flags, cwd=REPO):
@@ -69,8 +107,10 @@ def run_ok(script, *flags, cwd=REPO):
 def completed_runs(tmp_path_factory):
     """One tiny completed run of each script (checkpoint every 2 updates), run side by side."""
     root = tmp_path_factory.mktemp("completed")
-    processes = {script: start(script, *TINY[script], "--no-cuda", "--checkpoint-every", "2",
-                               "--run-dir", str(root / script)) for script in SCRIPTS}
+    processes = {
+        script: start(script, *TINY[script], "--no-cuda", "--checkpoint-every", "2", "--run-dir", str(root / script))
+        for script in SCRIPTS
+    }
     for script, process in processes.items():
         rc, stdout, stderr = finish(process)
         assert rc == 0, stderr[-3000:]
@@ -88,22 +128,46 @@ def test_the_bookkeeping_block_is_byte_identical_in_the_three_scripts():
         with open(os.path.join(REPO, script)) as f:
             source = f.read()
         assert source.count(BLOCK_START) == 1 and source.count(BLOCK_END) == 1, script
-        blocks.append(source[source.index(BLOCK_START):source.index(BLOCK_END)])
+        blocks.append(source[source.index(BLOCK_START) : source.index(BLOCK_END)])
     assert blocks[0] == blocks[1] == blocks[2]
-    assert 150 < len(blocks[0].splitlines()) <= 201  # the whole block, not a stub; and short
+    assert 200 < len(blocks[0].splitlines()) <= 262  # the whole block (as ruff formats it), not a stub; and short
 
 
 def test_the_shared_args_have_one_order_and_one_docstring():
     def fields(script):
         with open(os.path.join(REPO, script)) as f:
             source = f.read()
-        body = source[source.index("class Args:"):source.index("\n\n\n", source.index("class Args:"))]
+        body = source[source.index("class Args:") : source.index("\n\n\n", source.index("class Args:"))]
         return re.findall(r"\n    (\w+): .*\n    \"\"\"(.*)\"\"\"", body)
 
-    shared = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
-              "optimizer", "learning_rate", "adam_eps", "trac_betas", "trac_eps", "num_envs", "num_steps", "update_epochs", "gamma",
-              "gae_lambda", "clip_coef", "clip_vloss", "norm_adv", "ent_coef", "vf_coef", "max_grad_norm",
-              "run_dir", "checkpoint_every", "resume")
+    shared = (
+        "exp_name",
+        "seed",
+        "torch_deterministic",
+        "cuda",
+        "track",
+        "wandb_project_name",
+        "wandb_entity",
+        "optimizer",
+        "learning_rate",
+        "adam_eps",
+        "trac_betas",
+        "trac_eps",
+        "num_envs",
+        "num_steps",
+        "update_epochs",
+        "gamma",
+        "gae_lambda",
+        "clip_coef",
+        "clip_vloss",
+        "norm_adv",
+        "ent_coef",
+        "vf_coef",
+        "max_grad_norm",
+        "run_dir",
+        "checkpoint_every",
+        "resume",
+    )
     docs = [dict(fields(script)) for script in SCRIPTS]
     orders = [[name for name, _ in fields(script) if name in shared] for script in SCRIPTS]
     assert orders[0] == orders[1] == orders[2] and len(orders[0]) == len(shared)
@@ -124,9 +188,19 @@ def malicious_checkpoint(path, marker):
 
 # Refusals whose check is the script's own: its validation, its memory estimate, its warm start and
 # its name in the checkpoint (each also shows that the script refuses before it builds an env).
-SCRIPT_SPECIFIC_REFUSALS = ("non-finite learning rate", "no memory for the size", "warm start longer than the run",
-                            "checkpoint of another script", "negative seed", "seed of 2**32", "a billion tasks",
-                            "a beta of 1", "betas that are not numbers", "a TRAC flag with adam", "a batch of one")
+SCRIPT_SPECIFIC_REFUSALS = (
+    "non-finite learning rate",
+    "no memory for the size",
+    "warm start longer than the run",
+    "checkpoint of another script",
+    "negative seed",
+    "seed of 2**32",
+    "a billion tasks",
+    "a beta of 1",
+    "betas that are not numbers",
+    "a TRAC flag with adam",
+    "a batch of one",
+)
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -156,42 +230,61 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
         "non-finite learning rate": (tiny + ["--learning-rate", "inf", "--run-dir", str(fresh)], "finite"),
         "negative seed": (tiny + ["--seed", "-1", "--run-dir", str(fresh)], "--seed must be in [0, 2**32)"),
         "seed of 2**32": (tiny + ["--seed", str(2**32), "--run-dir", str(fresh)], "--seed must be in [0, 2**32)"),
-        "a billion tasks": (tiny + ["--num-tasks", "1000000000", "--run-dir", str(fresh)],
-                            "--num-tasks 1000000000 needs about"),
+        "a billion tasks": (
+            tiny + ["--num-tasks", "1000000000", "--run-dir", str(fresh)],
+            "--num-tasks 1000000000 needs about",
+        ),
         "no memory for the size": (tiny + HUGE[script] + ["--run-dir", str(fresh)], "GiB"),
-        "warm start longer than the run": (tiny + ["--optimizer", "trac"] + LONG_WARM_START[script]
-                                           + ["--run-dir", str(fresh)], "leaves no update for TRAC"),
+        "warm start longer than the run": (
+            tiny + ["--optimizer", "trac"] + LONG_WARM_START[script] + ["--run-dir", str(fresh)],
+            "leaves no update for TRAC",
+        ),
         "a beta of 1": (tiny + ["--trac-betas", "0.9,1", "--run-dir", str(fresh)], "--trac-betas must be"),
-        "betas that are not numbers": (tiny + ["--trac-betas", "0.9 0.99", "--run-dir", str(fresh)],
-                                       "--trac-betas must be"),
-        "a TRAC flag with adam": (tiny + ["--optimizer", "adam", "--trac-eps", "1e-4", "--run-dir", str(fresh)],
-                                  "--trac-eps needs --optimizer trac"),
+        "betas that are not numbers": (tiny + ["--trac-betas", "0.9 0.99", "--run-dir", str(fresh)], "--trac-betas must be"),
+        "a TRAC flag with adam": (
+            tiny + ["--optimizer", "adam", "--trac-eps", "1e-4", "--run-dir", str(fresh)],
+            "--trac-eps needs --optimizer trac",
+        ),
         "run dir through a file": (tiny + ["--run-dir", str(tmp_path / "a_file" / "run")], "cannot write"),
         "run dir holding a run": (tiny + ["--run-dir", str(own)], "already holds a run"),
         "garbage checkpoint": (["--resume", str(dirs["garbage"])], "cannot be read"),
         "truncated checkpoint": (["--resume", str(dirs["truncated"])], "cannot be read"),
         "checkpoint of another script": (["--resume", str(dirs["foreign"])], f"checkpoint of {other.name}"),
         "crafted checkpoint": (["--resume", str(dirs["crafted"])], "cannot be read"),
-        "metrics shorter than the checkpoint": (["--resume", str(dirs["short"])],
-                                                "is shorter than at the checkpoint of update 6"),
-        "an episode of 10**12 steps": (tiny + ["--max-episode-steps", str(10**12), "--run-dir", str(fresh)],
-                                       "--num-envs 2 x --max-episode-steps 1000000000000 needs about"),
+        "metrics shorter than the checkpoint": (
+            ["--resume", str(dirs["short"])],
+            "is shorter than at the checkpoint of update 6",
+        ),
+        "an episode of 10**12 steps": (
+            tiny + ["--max-episode-steps", str(10**12), "--run-dir", str(fresh)],
+            "--num-envs 2 x --max-episode-steps 1000000000000 needs about",
+        ),
         "metrics deleted": (["--resume", str(dirs["no metrics"])], "is shorter than at the checkpoint"),
         "empty dir": (["--resume", str(dirs["empty"])], "no run of"),
         "schedule change on resume": (["--resume", str(own), "--num-tasks", "5"], "--num-tasks cannot change"),
         "algorithm change on resume": (["--resume", str(own), "--learning-rate", "0.5"], "--learning-rate cannot change"),
-        "another run dir beside resume": (["--resume", str(own), "--run-dir", str(fresh)],
-                                          f"--run-dir {fresh} cannot be given beside --resume {own}"),
-        "a store-delta flag without mechanic": (tiny + ["--optimizer", "trac", "--mechanic-store-delta", "--run-dir",
-                                                        str(fresh)], "--mechanic-store-delta needs --optimizer mechanic"),
-        "a shift scale without a shift": (tiny + ["--shift", "none", "--shift-scale", "1", "--run-dir", str(fresh)],
-                                          "--shift-scale needs --shift observation"),
-        "a shift distribution with gravity": (tiny + ["--shift", "gravity", "--shift-distribution", "uniform",
-                                                      "--run-dir", str(fresh)], "--shift-distribution needs --shift"),
+        "another run dir beside resume": (
+            ["--resume", str(own), "--run-dir", str(fresh)],
+            f"--run-dir {fresh} cannot be given beside --resume {own}",
+        ),
+        "a store-delta flag without mechanic": (
+            tiny + ["--optimizer", "trac", "--mechanic-store-delta", "--run-dir", str(fresh)],
+            "--mechanic-store-delta needs --optimizer mechanic",
+        ),
+        "a shift scale without a shift": (
+            tiny + ["--shift", "none", "--shift-scale", "1", "--run-dir", str(fresh)],
+            "--shift-scale needs --shift observation",
+        ),
+        "a shift distribution with gravity": (
+            tiny + ["--shift", "gravity", "--shift-distribution", "uniform", "--run-dir", str(fresh)],
+            "--shift-distribution needs --shift",
+        ),
     }
     if script != SCRIPTS[0]:  # the vision scripts normalize advantages over the batch: one step gives NaN
-        cases["a batch of one"] = (tiny + ["--num-envs", "1", "--num-steps", "1", "--num-minibatches", "1",
-                                           "--run-dir", str(fresh)], "batch 1 (--num-envs 1 x --num-steps 1) is too small")
+        cases["a batch of one"] = (
+            tiny + ["--num-envs", "1", "--num-steps", "1", "--num-minibatches", "1", "--run-dir", str(fresh)],
+            "batch 1 (--num-envs 1 x --num-steps 1) is too small",
+        )
     if script != SCRIPTS[0]:  # the rest is the shared block's code: the first script shows it
         cases = {name: case for name, case in cases.items() if name in SCRIPT_SPECIFIC_REFUSALS}
     began = time.time()
@@ -223,9 +316,13 @@ def test_resume_keeps_the_runs_flags_and_allows_the_safe_ones(script, completed_
 def test_a_run_killed_before_its_first_checkpoint_resumes_by_starting_over(completed_runs, tmp_path):
     script = SCRIPTS[0]  # the start-over logic is the shared block's: one script shows it
     run_dir = tmp_path / "run"
-    process = subprocess.Popen(command(script, *TINY[script], "--no-cuda", "--checkpoint-every", "0",
-                                       "--run-dir", str(run_dir)), env=ENV, cwd=REPO,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        command(script, *TINY[script], "--no-cuda", "--checkpoint-every", "0", "--run-dir", str(run_dir)),
+        env=ENV,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 240
     while not (run_dir / "metrics.jsonl").exists() or not (run_dir / "metrics.jsonl").read_text().count("\n"):
         assert process.poll() is None and time.time() < deadline
@@ -263,9 +360,25 @@ def test_default_run_dirs_never_collide(tmp_path):
 def test_summaries_share_their_keys(completed_runs):
     keys = [set(read_summary(completed_runs[script])) for script in SCRIPTS]
     assert keys[0] == keys[1] == keys[2]
-    assert {"script", "env_id", "optimizer", "seed", "num_tasks", "updates_per_task", "steps_per_task", "updates",
-            "total_timesteps", "completed", "cumulative_reward", "task_mean_return", "final_scale", "wall_time_s",
-            "sps", "code", "args"} == keys[0]
+    assert {
+        "script",
+        "env_id",
+        "optimizer",
+        "seed",
+        "num_tasks",
+        "updates_per_task",
+        "steps_per_task",
+        "updates",
+        "total_timesteps",
+        "completed",
+        "cumulative_reward",
+        "task_mean_return",
+        "final_scale",
+        "wall_time_s",
+        "sps",
+        "code",
+        "args",
+    } == keys[0]
     # Which code made the run: the commit of this checkout (clean or not) and the packages' versions.
     code = read_summary(completed_runs[SCRIPTS[0]])["code"]
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
@@ -311,9 +424,10 @@ def test_a_run_dir_in_use_refuses_a_second_process_until_the_first_is_killed(tmp
         rc, _, stderr = finish(second)
         lines = stderr.strip().splitlines()
         assert rc == 2 and len(lines) == 1, stderr[-2000:]
-        assert lines[0] in (f"error: {run_dir} is in use by another process",
-                            f"error: {run_dir} already holds a run; continue it with --resume {run_dir} "
-                            "or pick another --run-dir"), lines
+        assert lines[0] in (
+            f"error: {run_dir} is in use by another process",
+            f"error: {run_dir} already holds a run; continue it with --resume {run_dir} or pick another --run-dir",
+        ), lines
     assert first.poll() is None, "the first run should still be going"
     first.kill()  # kill -9 ends the process, and with it its lock
     first.wait(timeout=60)
@@ -351,14 +465,24 @@ def test_a_second_ctrl_c_stops_at_once_in_one_line(tmp_path):
 # the weights NaN (caught after the update); a single step leaves them finite, and the next rollout's logits
 # overflow (caught before sampling, where CUDA would die with a device-side assert).
 DIVERGING = {  # (flags, the error, the last good update)
-    "weights": {"ppo_control_lifelong.py": (["--minibatch-size", "8"], "the weights are not finite", 0),
-                "ppo_procgen_lifelong.py": (["--update-epochs", "1"], "the weights are not finite", 0),
-                "ppo_atari_lifelong.py": ([], "the weights are not finite", 0)},
-    "logits": {"ppo_control_lifelong.py": (["--minibatch-size", "1000", "--update-epochs", "1"],
-                                           "the policy's logits are not finite", 1),
-               "ppo_procgen_lifelong.py": (["--update-epochs", "1", "--num-minibatches", "1"],
-                                           "the policy's logits are not finite", 1),
-               "ppo_atari_lifelong.py": (["--num-minibatches", "1"], "the policy's logits are not finite", 1)},
+    "weights": {
+        "ppo_control_lifelong.py": (["--minibatch-size", "8"], "the weights are not finite", 0),
+        "ppo_procgen_lifelong.py": (["--update-epochs", "1"], "the weights are not finite", 0),
+        "ppo_atari_lifelong.py": ([], "the weights are not finite", 0),
+    },
+    "logits": {
+        "ppo_control_lifelong.py": (
+            ["--minibatch-size", "1000", "--update-epochs", "1"],
+            "the policy's logits are not finite",
+            1,
+        ),
+        "ppo_procgen_lifelong.py": (
+            ["--update-epochs", "1", "--num-minibatches", "1"],
+            "the policy's logits are not finite",
+            1,
+        ),
+        "ppo_atari_lifelong.py": (["--num-minibatches", "1"], "the policy's logits are not finite", 1),
+    },
 }
 
 
@@ -367,13 +491,29 @@ DIVERGING = {  # (flags, the error, the last good update)
 def test_a_diverged_policy_stops_in_one_line_and_resumes_from_the_last_good_checkpoint(script, case, tmp_path):
     flags, error, last_good = DIVERGING[case][script]
     run_dir = tmp_path / "run"
-    rc, _, stderr = finish(start(script, *TINY[script], *flags, "--no-cuda", "--optimizer", "adam", "--learning-rate",
-                                 "1e30", "--checkpoint-every", "1", "--run-dir", str(run_dir)))
+    rc, _, stderr = finish(
+        start(
+            script,
+            *TINY[script],
+            *flags,
+            "--no-cuda",
+            "--optimizer",
+            "adam",
+            "--learning-rate",
+            "1e30",
+            "--checkpoint-every",
+            "1",
+            "--run-dir",
+            str(run_dir),
+        )
+    )
     lines = stderr.strip().splitlines()
     assert rc == 1 and len(lines) == 1, stderr[-2000:]  # no traceback, no CUDA assert
     saved = f"the checkpoint of update {last_good}" if last_good else "no checkpoint yet"
-    assert lines[0] == (f"error: {error} (the updates diverged), in update {last_good + 1}/{UPDATES}; {run_dir} "
-                        f"holds its metrics and {saved}: continue with --resume {run_dir}")
+    assert lines[0] == (
+        f"error: {error} (the updates diverged), in update {last_good + 1}/{UPDATES}; {run_dir} "
+        f"holds its metrics and {saved}: continue with --resume {run_dir}"
+    )
     rows, summary = read_metrics(run_dir), read_summary(run_dir)
     assert summary["completed"] is False and summary["updates"] == len(rows) == last_good
     assert all(math.isfinite(row[key]) for row in rows for key in ("policy_loss", "value_loss", "entropy"))
@@ -408,23 +548,28 @@ def test_a_completed_run_is_never_started_over_nor_touched_by_resume(completed_r
     # Another run's dir beside --resume: refused, and neither dir is touched.
     files = {p.name: p.read_bytes() for p in other.iterdir()}
     rc, _, stderr = finish(start(script, "--resume", str(run_dir), "--run-dir", str(other)))
-    assert rc == 2 and stderr == f"error: --run-dir {other} cannot be given beside --resume {run_dir}: a run " \
-                                 "continues in its own dir\n", stderr
+    assert (
+        rc == 2
+        and stderr == f"error: --run-dir {other} cannot be given beside --resume {run_dir}: a run continues in its own dir\n"
+    ), stderr
     assert {p.name: p.read_bytes() for p in other.iterdir()} == files
 
 
 def file_size_limit(limit):
     """For Popen(preexec_fn=...): no file of the process may grow past `limit` bytes, the write failing with
     EFBIG (SIGXFSZ ignored), as a full disk fails it: the test's stand-in for a small tmpfs."""
+
     def limit_file_size():
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
     return limit_file_size
 
 
 def strict_rows(run_dir):
     def refuse_constant(name):
         raise ValueError(f"{name} is not strict JSON")
+
     with open(run_dir / "metrics.jsonl") as f:
         return [json.loads(line, parse_constant=refuse_constant) for line in f]
 
@@ -434,17 +579,28 @@ def test_a_write_that_fails_stops_in_one_line_with_consistent_files_and_resumes(
     # A checkpoint is ~1.4 MB, the summary ~2 KB, a row ~300 bytes: a checkpoint that does not fit, or a
     # metrics.jsonl that fills the room after a dozen rows (and a row written in part).
     script, run_dir = SCRIPTS[0], tmp_path / "run"
-    flags, limit = {"checkpoint too large": (["--checkpoint-every", "3"], 100_000),
-                    "metrics row cut short": (["--checkpoint-every", "0"], 4_000)}[case]
+    flags, limit = {
+        "checkpoint too large": (["--checkpoint-every", "3"], 100_000),
+        "metrics row cut short": (["--checkpoint-every", "0"], 4_000),
+    }[case]
     flags = ["--num-tasks", "2", "--updates-per-task", "30", "--max-episode-steps", "20", "--no-cuda", *flags]
-    process = subprocess.Popen(command(script, *flags, "--run-dir", str(run_dir)), cwd=REPO, env=ENV, text=True,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=file_size_limit(limit))
+    process = subprocess.Popen(
+        command(script, *flags, "--run-dir", str(run_dir)),
+        cwd=REPO,
+        env=ENV,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        preexec_fn=file_size_limit(limit),
+    )
     rc, _, stderr = finish(process)
     rows, summary = strict_rows(run_dir), read_summary(run_dir)
     updates = 3 if case == "checkpoint too large" else len(rows)
     path = run_dir / ("checkpoint.pt" if case == "checkpoint too large" else "metrics.jsonl")
-    assert rc == 2 and stderr == (f"error: [Errno 27] File too large: '{path}', in update {updates + 1}/60; {run_dir} "
-                                  f"holds its metrics and no checkpoint yet: continue with --resume {run_dir}\n"), stderr
+    assert rc == 2 and stderr == (
+        f"error: [Errno 27] File too large: '{path}', in update {updates + 1}/60; {run_dir} "
+        f"holds its metrics and no checkpoint yet: continue with --resume {run_dir}\n"
+    ), stderr
     assert 2 < len(rows) == updates == summary["updates"] and summary["completed"] is False
     assert [row["update"] for row in rows] == list(range(1, updates + 1))
     assert sorted(p.name for p in run_dir.iterdir()) == ["metrics.jsonl", "summary.json"]  # no .tmp left
@@ -456,8 +612,20 @@ def test_a_write_that_fails_stops_in_one_line_with_consistent_files_and_resumes(
 def test_metrics_rows_are_strict_json(tmp_path):
     # Rewards scaled to 1e308 overflow the value targets: the losses are not finite (TRAC skips those steps).
     script, run_dir = SCRIPTS[0], tmp_path / "run"
-    run_ok(script, "--num-tasks", "1", "--updates-per-task", "3", "--max-episode-steps", "20", "--no-cuda",
-           "--reward-scale", "1e308", "--run-dir", str(run_dir))
+    run_ok(
+        script,
+        "--num-tasks",
+        "1",
+        "--updates-per-task",
+        "3",
+        "--max-episode-steps",
+        "20",
+        "--no-cuda",
+        "--reward-scale",
+        "1e308",
+        "--run-dir",
+        str(run_dir),
+    )
     rows = strict_rows(run_dir)  # no NaN or Infinity token
     assert len(rows) == 3 and all(row["value_loss"] is None and row["nonfinite_steps"] > 0 for row in rows)
     assert math.isfinite(rows[-1]["entropy"])

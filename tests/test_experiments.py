@@ -38,13 +38,19 @@ CONTROL = "ppo_control_lifelong.py"
 
 
 def tool(name, *args, expect_rc=0, timeout=300):
-    result = subprocess.run([sys.executable, os.path.join(EXPERIMENTS, name), *map(str, args)],
-                            capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    result = subprocess.run(
+        [sys.executable, os.path.join(EXPERIMENTS, name), *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+    )
     assert result.returncode == expect_rc, result.stdout[-3000:] + result.stderr[-3000:]
     return result
 
 
 # ---------------------------------------------------------------- hand-made run dirs
+
 
 def write_run(root, env, method_args, seed, returns, updates_per_task=3, completed=True, scales=None):
     """A run dir as the control script writes it, with the given episode_return per update."""
@@ -53,17 +59,47 @@ def write_run(root, env, method_args, seed, returns, updates_per_task=3, complet
     num_tasks = math.ceil(len(returns) / updates_per_task) if completed else 2
     with open(os.path.join(run_dir, "metrics.jsonl"), "w") as f:
         for i, episode_return in enumerate(returns):
-            f.write(json.dumps({"update": i + 1, "global_step": 10 * (i + 1), "task": i // updates_per_task,
-                                "episode_return": episode_return, "episodes": int(episode_return is not None),
-                                "scale": None if scales is None else scales[i], "sps": 100}) + "\n")
-    args = {"env_id": env, "seed": seed, "num_tasks": num_tasks, "updates_per_task": updates_per_task,
-            "activation": "leaky_relu", "layer_norm": False, "l2_init_coef": 0.0, "reset_on_shift": False,
-            **method_args}
+            f.write(
+                json.dumps(
+                    {
+                        "update": i + 1,
+                        "global_step": 10 * (i + 1),
+                        "task": i // updates_per_task,
+                        "episode_return": episode_return,
+                        "episodes": int(episode_return is not None),
+                        "scale": None if scales is None else scales[i],
+                        "sps": 100,
+                    }
+                )
+                + "\n"
+            )
+    args = {
+        "env_id": env,
+        "seed": seed,
+        "num_tasks": num_tasks,
+        "updates_per_task": updates_per_task,
+        "activation": "leaky_relu",
+        "layer_norm": False,
+        "l2_init_coef": 0.0,
+        "reset_on_shift": False,
+        **method_args,
+    }
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump({"script": "ppo_control_lifelong.py", "env_id": env, "optimizer": args["optimizer"], "seed": seed,
-                   "num_tasks": num_tasks, "updates_per_task": updates_per_task, "updates": len(returns),
-                   "completed": completed, "cumulative_reward": float(np.sum(aggregate.carried_returns(
-                       [{"episode_return": r} for r in returns]))), "args": args}, f)
+        json.dump(
+            {
+                "script": "ppo_control_lifelong.py",
+                "env_id": env,
+                "optimizer": args["optimizer"],
+                "seed": seed,
+                "num_tasks": num_tasks,
+                "updates_per_task": updates_per_task,
+                "updates": len(returns),
+                "completed": completed,
+                "cumulative_reward": float(np.sum(aggregate.carried_returns([{"episode_return": r} for r in returns]))),
+                "args": args,
+            },
+            f,
+        )
     return run_dir
 
 
@@ -84,8 +120,9 @@ def hand_made_runs(tmp_path):
     for env, table in (("CartPole-v1", CARTPOLE), ("Acrobot-v1", ACROBOT)):
         for method, runs in table.items():
             for seed, (returns, _) in enumerate(runs, start=1):
-                write_run(tmp_path / "runs", env, method_args[method], seed, returns,
-                          scales=SCALES if method == "trac" else None)
+                write_run(
+                    tmp_path / "runs", env, method_args[method], seed, returns, scales=SCALES if method == "trac" else None
+                )
     # Neither counted by default: an incomplete run, nor a duplicate of adam seed 1.
     write_run(tmp_path / "runs", "CartPole-v1", TRAC, 4, [1000, 1000, 1000], completed=False)
     write_run(tmp_path / "runs" / "copy", "CartPole-v1", ADAM, 1, [1000] * 6)
@@ -94,10 +131,10 @@ def hand_made_runs(tmp_path):
 
 def markdown_rows(text, heading):
     """The body rows of the first markdown table after `heading`, as {first cell: [cells]}."""
-    lines = text[text.index(heading):].splitlines()
+    lines = text[text.index(heading) :].splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("|"))
     rows = {}
-    for line in lines[start + 2:]:
+    for line in lines[start + 2 :]:
         if not line.startswith("|"):
             break
         cells = [c.strip() for c in line.strip("|").split("|")]
@@ -147,8 +184,10 @@ def test_aggregate_table_numbers(hand_made_runs):
 
     header, rows = markdown_rows(out, "### Cumulative reward")
     assert header == ["adam", "trac", "crelu"]
-    sums = {env: {m: [s for _, s in runs] for m, runs in table.items()}
-            for env, table in (("CartPole-v1", CARTPOLE), ("Acrobot-v1", ACROBOT))}
+    sums = {
+        env: {m: [s for _, s in runs] for m, runs in table.items()}
+        for env, table in (("CartPole-v1", CARTPOLE), ("Acrobot-v1", ACROBOT))
+    }
     assert sums["CartPole-v1"]["adam"] == [85, 32, 36]
     for env in sums:
         for method, cell in zip(header, rows[env]):
@@ -178,20 +217,23 @@ def test_aggregate_table_numbers(hand_made_runs):
     assert float(rows["CartPole-v1"][2]) == pytest.approx(paired_by_formula([180, 190], [6, 12])[3], rel=5e-3)
     assert rows["Acrobot-v1"][2] == "–"  # no crelu runs there
     assert "(trac - adam) / |adam|" in out and "scipy.stats.ttest_rel" in out
-    assert "Here 3 of the 3 comparisons are paired (1 of them on fewer seeds than a method has: paired, 2 seeds of 3 vs 2)." in out
+    assert (
+        "Here 3 of the 3 comparisons are paired (1 of them on fewer seeds than a method has: paired, 2 seeds of 3 vs 2)."
+        in out
+    )
 
     # Per task: the mean of each run's non-null returns in the task, then mean and SE over seeds.
     header, rows = markdown_rows(out, "### Mean return per task: CartPole-v1")
     assert header == ["task 1", "task 2"]
-    for cell, per_seed in ((rows["adam"][0], [15, 4, 6]), (rows["adam"][1], [5, 8, 6]),
-                           (rows["trac"][1], [30, 35, 25])):
+    for cell, per_seed in ((rows["adam"][0], [15, 4, 6]), (rows["adam"][1], [5, 8, 6]), (rows["trac"][1], [30, 35, 25])):
         mean, se, n = parse_cell(cell)
         expected_mean, expected_se = by_hand_mean_se(per_seed)
         assert (mean, n) == (pytest.approx(expected_mean, abs=0.006), 3) and se == pytest.approx(expected_se, abs=0.006)
 
     # --scale divides; --include-incomplete counts the partial run (1000 * 3 more for trac).
-    _, rows = markdown_rows(tool("aggregate.py", hand_made_runs, "--scale", 10, "--include-incomplete").stdout,
-                            "### Cumulative reward")
+    _, rows = markdown_rows(
+        tool("aggregate.py", hand_made_runs, "--scale", 10, "--include-incomplete").stdout, "### Cumulative reward"
+    )
     assert parse_cell(rows["CartPole-v1"][0])[0] == pytest.approx(5.1, abs=0.006)
     assert parse_cell(rows["CartPole-v1"][1])[:3:2] == (pytest.approx((470 + 3000) / 4 / 10, abs=0.006), 4)
 
@@ -203,7 +245,6 @@ def test_aggregate_reads_gzipped_metrics_as_results_keeps_them(hand_made_runs):
             packed.write(plain.read())
         path.unlink()
     assert tool("aggregate.py", hand_made_runs).stdout == before
-
 
 
 def rewrite_metrics(run_dir, keep):
@@ -218,8 +259,9 @@ def rewrite_metrics(run_dir, keep):
 def seeds_per_cell(text):
     """{(env, method): number of seeds} of the cumulative-reward table."""
     header, rows = markdown_rows(text, "### Cumulative reward")
-    return {(env, method): parse_cell(cell)[2] for env, cells in rows.items()
-            for method, cell in zip(header, cells) if cell != "–"}
+    return {
+        (env, method): parse_cell(cell)[2] for env, cells in rows.items() for method, cell in zip(header, cells) if cell != "–"
+    }
 
 
 def test_aggregate_leaves_out_runs_whose_summary_and_metrics_disagree(hand_made_runs):
@@ -242,8 +284,13 @@ def test_aggregate_leaves_out_runs_whose_summary_and_metrics_disagree(hand_made_
     summary = {"completed": False, "updates": 3}
     rows = [{"update": u} for u in (1, 2, 3, 4)]
     assert aggregate.disagreement(summary, rows, "metrics.jsonl") is None
-    assert aggregate.disagreement(summary, rows[:2], "metrics.jsonl") == "summary.json says 3 updates, metrics.jsonl has only 2"
-    assert aggregate.disagreement({**summary, "completed": True}, rows, "m") == "summary.json says completed at 3 updates, m has 4"
+    assert (
+        aggregate.disagreement(summary, rows[:2], "metrics.jsonl") == "summary.json says 3 updates, metrics.jsonl has only 2"
+    )
+    assert (
+        aggregate.disagreement({**summary, "completed": True}, rows, "m")
+        == "summary.json says completed at 3 updates, m has 4"
+    )
 
 
 def test_aggregate_and_plot_name_a_damaged_summary_or_metrics_file_and_go_on(hand_made_runs, tmp_path):
@@ -264,8 +311,10 @@ def test_aggregate_and_plot_name_a_damaged_summary_or_metrics_file_and_go_on(han
         assert "Traceback" not in result.stderr, result.stderr
         warnings = [line for line in result.stderr.splitlines() if line.startswith("warning: ")]
         for path in (broken_summary, not_an_object, truncated + ".gz"):
-            assert sum(line.startswith(f"warning: {path} ") and line.endswith("; left out") for line in warnings) == 1, \
-                (path, result.stderr)
+            assert sum(line.startswith(f"warning: {path} ") and line.endswith("; left out") for line in warnings) == 1, (
+                path,
+                result.stderr,
+            )
         assert f"warning: {broken_summary} is not readable JSON (" in result.stderr
         assert f"warning: {not_an_object} holds a list, not a JSON object; left out" in result.stderr
         assert f"warning: {truncated}.gz is truncated or damaged (" in result.stderr
@@ -280,6 +329,7 @@ def test_aggregate_and_plot_name_a_damaged_summary_or_metrics_file_and_go_on(han
     result = tool("aggregate.py", hand_made_runs)
     assert f"warning: {not_an_object} lacks completed, updates, cumulative_reward; left out" in result.stderr
 
+
 def test_methods_flag_selects_and_orders_the_columns(hand_made_runs, tmp_path):
     out = tool("aggregate.py", hand_made_runs, "--methods", "crelu,adam", "--per-task").stdout
     header, rows = markdown_rows(out, "### Cumulative reward")
@@ -291,11 +341,16 @@ def test_methods_flag_selects_and_orders_the_columns(hand_made_runs, tmp_path):
     assert list(markdown_rows(out, "### Mean return per task: CartPole-v1")[1]) == ["crelu", "adam"]
     failed = tool("aggregate.py", hand_made_runs, "--methods", "adam,reset", expect_rc=1)
     assert failed.stderr.strip().splitlines()[-1] == (  # after the notes on the runs left out
-        "error: --methods 'adam,reset': no runs of reset; the runs hold adam, trac, crelu")
+        "error: --methods 'adam,reset': no runs of reset; the runs hold adam, trac, crelu"
+    )
     tool("plot.py", hand_made_runs, "--methods", "trac", "--out", tmp_path / "only_trac")
     assert (tmp_path / "only_trac" / "returns.png").stat().st_size > 10_000
-    assert tool("plot.py", hand_made_runs, "--methods", "sgd", expect_rc=1).stderr.strip().splitlines()[-1].startswith(
-        "error: --methods 'sgd': no runs of sgd")
+    assert (
+        tool("plot.py", hand_made_runs, "--methods", "sgd", expect_rc=1)
+        .stderr.strip()
+        .splitlines()[-1]
+        .startswith("error: --methods 'sgd': no runs of sgd")
+    )
 
 
 def test_normalized_reward_table_by_hand(hand_made_runs):
@@ -304,12 +359,14 @@ def test_normalized_reward_table_by_hand(hand_made_runs):
     assert header == ["return range", "adam", "trac", "p trac vs adam"]
     # CartPole's returns span 4 to 50 over both methods' updates (nulls carried, 0 before the first).
     low, high = 4.0, 50.0
+
     def score(returns):
         carried, last = [], 0.0
         for r in returns:
             last = r if r is not None else last
             carried.append((last - low) / (high - low))
         return sum(carried) / len(carried)
+
     expected = {m: [score(r) for r, _ in CARTPOLE[m]] for m in ("adam", "trac")}
     assert rows["CartPole-v1"][0] == "4.0 to 50.0"
     for column, method in ((1, "adam"), (2, "trac")):
@@ -331,7 +388,7 @@ def test_difference_table_pairs_by_seed_by_hand(hand_made_runs):
     # trac and adam share seeds 1-3; crelu has 1-2 only, so the pair drops trac's seed 3.
     for column, other, label in ((0, "adam", "paired, 3 seeds"), (1, "crelu", "paired, 2 seeds of 3 vs 2")):
         b = sums[other]
-        difference, low, high, _ = paired_by_formula(sums["trac"][:len(b)], b)
+        difference, low, high, _ = paired_by_formula(sums["trac"][: len(b)], b)
         match = re.fullmatch(rf"{NUMBER} \[{NUMBER}, {NUMBER}\] \((.*)\)", rows["CartPole-v1"][column])
         assert match, rows["CartPole-v1"][column]
         assert float(match[1]) == pytest.approx(difference, abs=0.006)
@@ -395,22 +452,30 @@ def test_best_setting_is_the_highest_mean_per_env(tmp_path):
     # default, named plain adamw) 120 on average, wd 5 150; Acrobot wd 0.01 -300, wd 5 -390. CartPole
     # wd 5 rerun at seeds 3-5 falls to 60 over its 5 seeds, and stays the pick; Acrobot wd 15 has seed 1
     # only, so Acrobot is judged on seed 1. A better adam run is not of the family.
-    for env, wd, seed, returns in [("CartPole-v1", 0.01, 1, [10] * 6), ("CartPole-v1", 0.01, 2, [30] * 6),
-                                   ("CartPole-v1", 5, 1, [25] * 6), ("CartPole-v1", 5, 2, [25] * 6),
-                                   *[("CartPole-v1", 5, seed, [0] * 6) for seed in (3, 4, 5)],
-                                   ("Acrobot-v1", 0.01, 1, [-50] * 6), ("Acrobot-v1", 0.01, 2, [-90] * 6),
-                                   ("Acrobot-v1", 5, 1, [-60] * 6), ("Acrobot-v1", 5, 2, [-10] * 6),
-                                   ("Acrobot-v1", 15, 1, [-70] * 6)]:
+    for env, wd, seed, returns in [
+        ("CartPole-v1", 0.01, 1, [10] * 6),
+        ("CartPole-v1", 0.01, 2, [30] * 6),
+        ("CartPole-v1", 5, 1, [25] * 6),
+        ("CartPole-v1", 5, 2, [25] * 6),
+        *[("CartPole-v1", 5, seed, [0] * 6) for seed in (3, 4, 5)],
+        ("Acrobot-v1", 0.01, 1, [-50] * 6),
+        ("Acrobot-v1", 0.01, 2, [-90] * 6),
+        ("Acrobot-v1", 5, 1, [-60] * 6),
+        ("Acrobot-v1", 5, 2, [-10] * 6),
+        ("Acrobot-v1", 15, 1, [-70] * 6),
+    ]:
         write_run(tmp_path / "runs", env, {"optimizer": "adam", "weight_decay": wd}, seed, returns)
     write_run(tmp_path / "runs", "CartPole-v1", ADAM, 1, [400] * 6)
     result = tool("aggregate.py", tmp_path / "runs", "--best-setting", "adamw")
     assert result.stdout.split("\n") == ["Acrobot-v1 0.01", "CartPole-v1 5", ""]
-    assert ("CartPole-v1: adamw at 5 has the highest mean cumulative reward, 150.00 on seed(s) 1, 2, "
-            "those that every value has") in result.stderr
+    assert (
+        "CartPole-v1: adamw at 5 has the highest mean cumulative reward, 150.00 on seed(s) 1, 2, those that every value has"
+    ) in result.stderr
     assert "Acrobot-v1: adamw at 0.01 has the highest mean cumulative reward, -300.00 on seed(s) 1," in result.stderr
     refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac", expect_rc=1)
-    assert refused.stderr.strip() == ("error: --best-setting 'trac': not a method with a swept number (l2init, adamw, "
-                                      "adam_lr, trac_lr, trac_eps)")
+    assert refused.stderr.strip() == (
+        "error: --best-setting 'trac': not a method with a swept number (l2init, adamw, adam_lr, trac_lr, trac_eps)"
+    )
     refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac_betas", expect_rc=1)
     assert "not a method with a swept number" in refused.stderr
 
@@ -422,14 +487,25 @@ def test_method_names_are_shared_between_sweep_and_aggregate():
         expected = {"adam_lr": "adam_lr-0.001", "trac_lr": "trac_lr-0.001", "trac_eps": "trac", "trac_betas": "trac"}
         assert sweep.method_of(sweep.parse_flags(flags), CONTROL) == expected.get(name, name)  # eps, betas: defaults
     # Saved args are typed and hold every arg; method args at their defaults do not matter.
-    saved = {"optimizer": "adam", "activation": "leaky_relu", "layer_norm": False, "l2_init_coef": 0.0,
-             "weight_decay": 0.0, "reset_on_shift": False, "plasticity_injection": False, "learning_rate": 0.01}
+    saved = {
+        "optimizer": "adam",
+        "activation": "leaky_relu",
+        "layer_norm": False,
+        "l2_init_coef": 0.0,
+        "weight_decay": 0.0,
+        "reset_on_shift": False,
+        "plasticity_injection": False,
+        "learning_rate": 0.01,
+    }
     assert sweep.method_of(saved, CONTROL) == "adam"
     assert sweep.method_of({**saved, "activation": "crelu"}, CONTROL) == "crelu"
     assert sweep.method_of({**saved, "optimizer": "trac", "layer_norm": True}, CONTROL) == "trac_layernorm"
     assert sweep.method_of({**saved, "l2_init_coef": 1.0}, CONTROL) == "l2init"
     assert sweep.method_of({**saved, "l2_init_coef": 5.0}, CONTROL) == "l2init-5"
-    assert sweep.method_of({**saved, "layer_norm": True, "reset_on_shift": True}, CONTROL) == "adam+layer_norm=True+reset_on_shift=True"
+    assert (
+        sweep.method_of({**saved, "layer_norm": True, "reset_on_shift": True}, CONTROL)
+        == "adam+layer_norm=True+reset_on_shift=True"
+    )
     assert sweep.method_of({**saved, "optimizer": "trac", "warmstart_updates": 30}, CONTROL) == "warmstart"
     assert sweep.method_of({**saved, "optimizer": "trac", "warmstart_updates": 10}, CONTROL) == "trac+warmstart_updates=10"
     assert sweep.method_of({**saved, "weight_decay": 0.01}, CONTROL) == "adamw"
@@ -440,14 +516,24 @@ def test_method_names_are_shared_between_sweep_and_aggregate():
     assert sweep.method_of({**saved, "optimizer": "trac", "learning_rate": 0.001}, CONTROL) == "trac_lr-0.001"
     assert sweep.method_of({**saved, "optimizer": "trac", "trac_eps": 1e-4}, CONTROL) == "trac_eps-0.0001"
     assert sweep.method_of({**saved, "optimizer": "trac", "trac_eps": 1e-12}, CONTROL) == "trac_eps-1e-12"
-    assert sweep.method_of({**saved, "optimizer": "trac", "trac_betas": "0.9,0.99,0.999"},
-                           CONTROL) == "trac_betas-0.9+0.99+0.999"
+    assert (
+        sweep.method_of({**saved, "optimizer": "trac", "trac_betas": "0.9,0.99,0.999"}, CONTROL) == "trac_betas-0.9+0.99+0.999"
+    )
     assert sweep.method_of({**saved, "optimizer": "trac", "trac_betas": sweep.TRAC_BETAS}, CONTROL) == "trac"
     assert sweep.method_of({**saved, "optimizer": "trac-official"}, CONTROL) == "trac_official"
     assert sweep.method_of({**saved, "learning_rate": 0.0}, CONTROL) == "frozen"
     assert sweep.method_of({**saved, "learning_rate": 0.001}, CONTROL) == "adam_lr-0.001"
-    betas = sweep.plan_run("python", "ppo_control_lifelong.py", "Acrobot-v1", "trac_betas", 1, "out", [], {},
-                           {**sweep.METHOD_PARAMETERS, "trac_betas": "0.9999,0.99999,0.999999"})
+    betas = sweep.plan_run(
+        "python",
+        "ppo_control_lifelong.py",
+        "Acrobot-v1",
+        "trac_betas",
+        1,
+        "out",
+        [],
+        {},
+        {**sweep.METHOD_PARAMETERS, "trac_betas": "0.9999,0.99999,0.999999"},
+    )
     assert betas.run_dir == os.path.join("out", "Acrobot-v1", "trac_betas-0.9999+0.99999+0.999999", "seed1")
     assert betas.start_command[4:8] == ["--optimizer", "trac", "--trac-betas", "0.9999,0.99999,0.999999"]
     custom = {"wd": "--optimizer adam --weight-decay 0.01"}
@@ -456,10 +542,21 @@ def test_method_names_are_shared_between_sweep_and_aggregate():
     parameters = {**sweep.METHOD_PARAMETERS, "l2_init_coef": 5.0}
     run = sweep.plan_run("python", "ppo_control_lifelong.py", "CartPole-v1", "l2init", 2, "out", [], {}, parameters)
     assert run.run_dir == os.path.join("out", "CartPole-v1", "l2init-5", "seed2")
-    assert run.start_command[2:] == ["--env-id", "CartPole-v1", "--optimizer", "adam", "--l2-init-coef", "5.0",
-                                     "--seed", "2", "--run-dir", run.run_dir]
-    atari = sweep.plan_run("python", "ppo_atari_lifelong.py", "Qbert+Bowling", "trac", 1, "out", ["--cuda"], {},
-                           sweep.METHOD_PARAMETERS)
+    assert run.start_command[2:] == [
+        "--env-id",
+        "CartPole-v1",
+        "--optimizer",
+        "adam",
+        "--l2-init-coef",
+        "5.0",
+        "--seed",
+        "2",
+        "--run-dir",
+        run.run_dir,
+    ]
+    atari = sweep.plan_run(
+        "python", "ppo_atari_lifelong.py", "Qbert+Bowling", "trac", 1, "out", ["--cuda"], {}, sweep.METHOD_PARAMETERS
+    )
     assert atari.start_command[2:4] == ["--games", "Qbert,Bowling"]
     assert atari.name == "Qbert+Bowling/trac/seed1" == f"{sweep.env_label({'games': 'Qbert,Bowling'})}/trac/seed1"
     assert atari.resume_command[2:] == ["--resume", atari.run_dir, "--cuda"]
@@ -479,8 +576,11 @@ def test_committed_runs_keep_their_method_names():
             summary = json.load(f)
         env, method, seed = os.path.normpath(path).split(os.sep)[-4:-1]
         args = summary["args"]
-        assert (sweep.env_label(args), sweep.method_of(args, summary["script"]), f"seed{args['seed']}") == \
-            (env, method, seed), path
+        assert (sweep.env_label(args), sweep.method_of(args, summary["script"]), f"seed{args['seed']}") == (
+            env,
+            method,
+            seed,
+        ), path
 
 
 def test_learning_rate_and_mechanic_store_delta_methods_are_named_apart():
@@ -490,8 +590,10 @@ def test_learning_rate_and_mechanic_store_delta_methods_are_named_apart():
     assert sweep.method_of({**control, "learning_rate": 3e-3}, CONTROL) == "adam_lr-0.003"
     # Another method at another lr is not taken for that method at its default lr: TRAC's is trac_lr.
     assert sweep.method_of({**control, "optimizer": "trac", "learning_rate": 0.001}, CONTROL) == "trac_lr-0.001"
-    assert sweep.method_of({**control, "optimizer": "mechanic", "learning_rate": 0.001},
-                           CONTROL) == "mechanic+learning_rate=0.001"
+    assert (
+        sweep.method_of({**control, "optimizer": "mechanic", "learning_rate": 0.001}, CONTROL)
+        == "mechanic+learning_rate=0.001"
+    )
     # The vision scripts' default lr is 1e-3: their plain runs stay adam and trac.
     for script in ("ppo_procgen_lifelong.py", "ppo_atari_lifelong.py"):
         vision = {"optimizer": "adam", "env_id": "starpilot", "learning_rate": 1e-3, "steps_per_task": 100}
@@ -510,8 +612,10 @@ def test_learning_rate_and_mechanic_store_delta_methods_are_named_apart():
     assert sweep.method_of(mechanic, CONTROL) == "mechanic"
     assert sweep.method_of({**mechanic, "mechanic_store_delta": False}, CONTROL) == "mechanic"
     assert sweep.method_of({**mechanic, "mechanic_store_delta": True}, CONTROL) == "mechanic_delta"
-    assert sweep.parse_flags(shlex.split(sweep.METHODS["mechanic_delta"])) == {"optimizer": "mechanic",
-                                                                               "mechanic_store_delta": True}
+    assert sweep.parse_flags(shlex.split(sweep.METHODS["mechanic_delta"])) == {
+        "optimizer": "mechanic",
+        "mechanic_store_delta": True,
+    }
     # The run dirs: the lr of adam_lr from --learning-rate; an lr after "--" names the run as its summary will.
     parameters = {**sweep.METHOD_PARAMETERS, "learning_rate": 0.001}
     run = sweep.plan_run("python", CONTROL, "CartPole-v1", "adam_lr", 3, "out", [], {}, parameters)
@@ -531,18 +635,22 @@ def test_learning_rate_and_mechanic_store_delta_methods_are_named_apart():
 def test_learning_rate_runs_land_in_their_own_dirs_and_are_skipped_when_done(tmp_path):
     out = tmp_path / "sweep"
     flags = ["--num-tasks", "2", "--updates-per-task", "2", "--max-episode-steps", "10", "--no-cuda"]
-    grids = (["--methods", "adam_lr", "--learning-rate", "0.001", "--", *flags],
-             ["--methods", "trac", "--", *flags, "--learning-rate", "0.003"])
+    grids = (
+        ["--methods", "adam_lr", "--learning-rate", "0.001", "--", *flags],
+        ["--methods", "trac", "--", *flags, "--learning-rate", "0.003"],
+    )
     for grid in grids:
         tool("sweep.py", "--script", CONTROL, "--envs", "CartPole-v1", "--seeds", "1", "--workers", 1, "--out", out, *grid)
     runs = aggregate.load_runs([str(out)])
-    assert sorted((run.method, run.summary["args"]["learning_rate"]) for run in runs) == \
-        [("adam_lr-0.001", 0.001), ("trac_lr-0.003", 0.003)]
-    assert sorted(path.name for path in (out / "CartPole-v1").iterdir() if path.is_dir()) == \
-        ["adam_lr-0.001", "trac_lr-0.003"]
+    assert sorted((run.method, run.summary["args"]["learning_rate"]) for run in runs) == [
+        ("adam_lr-0.001", 0.001),
+        ("trac_lr-0.003", 0.003),
+    ]
+    assert sorted(path.name for path in (out / "CartPole-v1").iterdir() if path.is_dir()) == ["adam_lr-0.001", "trac_lr-0.003"]
     for grid, name in zip(grids, ("adam_lr-0.001", "trac_lr-0.003")):
-        plan = tool("sweep.py", "--script", CONTROL, "--envs", "CartPole-v1", "--seeds", "1", "--out", out, "--dry-run",
-                    *grid).stdout
+        plan = tool(
+            "sweep.py", "--script", CONTROL, "--envs", "CartPole-v1", "--seeds", "1", "--out", out, "--dry-run", *grid
+        ).stdout
         assert plan.strip() == f"# skip CartPole-v1/{name}/seed1: completed"
 
 
@@ -573,8 +681,18 @@ def test_plots_are_pngs(hand_made_runs, tmp_path):
     assert plot.swept_setting("l2init-5") == ("l2init", "λ=5") and plot.swept_setting("l2init") == ("l2init", "λ=1")
     assert plot.swept_setting("trac") is None and plot.swept_setting("adam") is None
     assert plot.swept_setting("l2init-big") is None and plot.swept_setting("my-method") is None
-    result = tool("plot.py", hand_made_runs, "--out", tmp_path / "plots", "--bars", "normalized",
-                  "--methods", "adam,trac", "--name", "claim")
+    result = tool(
+        "plot.py",
+        hand_made_runs,
+        "--out",
+        tmp_path / "plots",
+        "--bars",
+        "normalized",
+        "--methods",
+        "adam,trac",
+        "--name",
+        "claim",
+    )
     assert (tmp_path / "plots" / "claim-bars.png").read_bytes()[:4] == b"\x89PNG"
     assert "claim-bars.png" in result.stdout and not (tmp_path / "plots" / "claim-returns.png").exists()
 
@@ -610,8 +728,9 @@ def test_a_figure_of_many_methods_gives_each_its_own_colour_and_explains_n(tmp_p
     assert plot.method_colours(["adam", "l2init-5"])["l2init-5"] == plot.PALETTE[len(table)]
 
 
-@pytest.mark.skipif(subprocess.run(["git", "-C", REPO, "rev-parse"], capture_output=True).returncode != 0,
-                    reason="not a git checkout")
+@pytest.mark.skipif(
+    subprocess.run(["git", "-C", REPO, "rev-parse"], capture_output=True).returncode != 0, reason="not a git checkout"
+)
 def test_the_plots_default_folder_is_ignored_by_git():
     assert plot.DEFAULT_OUT == "plots"
     for name in ("returns.png", "scale.png", "claim-bars.png"):
@@ -621,9 +740,25 @@ def test_the_plots_default_folder_is_ignored_by_git():
 
 # ---------------------------------------------------------------- the sweep runner, for real
 
+
 def sweep_args(out, seeds, *more):
-    return ["--script", "ppo_control_lifelong.py", "--envs", "CartPole-v1", "--methods", "adam", "--seeds", seeds,
-            "--workers", 2, "--out", out, *more, "--", *TINY]
+    return [
+        "--script",
+        "ppo_control_lifelong.py",
+        "--envs",
+        "CartPole-v1",
+        "--methods",
+        "adam",
+        "--seeds",
+        seeds,
+        "--workers",
+        2,
+        "--out",
+        out,
+        *more,
+        "--",
+        *TINY,
+    ]
 
 
 def log_headers(run_dir):
@@ -636,10 +771,12 @@ def test_sweep_skips_completed_resumes_interrupted_starts_over_stale(tmp_path):
     run_dir = {seed: str(out / "CartPole-v1" / "adam" / f"seed{seed}") for seed in (1, 2, 3)}
     # Two sweeps at once: seed 1 runs to the end; seed 2 gets Ctrl-C after its first update.
     command = [sys.executable, os.path.join(EXPERIMENTS, "sweep.py")]
-    first = subprocess.Popen(command + list(map(str, sweep_args(out, "1"))), cwd=REPO, text=True,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    second = subprocess.Popen(command + list(map(str, sweep_args(out, "2"))), cwd=REPO, text=True,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    first = subprocess.Popen(
+        command + list(map(str, sweep_args(out, "1"))), cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    second = subprocess.Popen(
+        command + list(map(str, sweep_args(out, "2"))), cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
     metrics = os.path.join(run_dir[2], "metrics.jsonl")
     deadline = time.time() + 120
     while not (os.path.exists(metrics) and os.path.getsize(metrics) > 0):
@@ -695,9 +832,22 @@ def test_a_niced_sweep_gives_its_runs_its_niceness_in_their_own_sessions(tmp_pat
     # Each run is a session of its own (for the sweep's signal forwarding), hence an autogroup of its own,
     # whose nice value, not the process's, sets its share of the CPU against other sessions.
     out = tmp_path / "sweep"
-    sweep_run = subprocess.Popen(["nice", "-n", "7", sys.executable, os.path.join(EXPERIMENTS, "sweep.py"),
-                                  *map(str, sweep_args(out, "1")), "--updates-per-task", "2"], cwd=REPO, text=True,
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    sweep_run = subprocess.Popen(
+        [
+            "nice",
+            "-n",
+            "7",
+            sys.executable,
+            os.path.join(EXPERIMENTS, "sweep.py"),
+            *map(str, sweep_args(out, "1")),
+            "--updates-per-task",
+            "2",
+        ],
+        cwd=REPO,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     run_dir, deadline, seen = str(out / "CartPole-v1" / "adam" / "seed1").encode(), time.time() + 120, []
     # The sweep sets the run's autogroup just after starting it: watch until it reads nice 7 or the run ends.
     while sweep_run.poll() is None and not (seen and seen[-1].endswith("nice 7")) and time.time() < deadline:
@@ -714,15 +864,26 @@ def test_a_niced_sweep_gives_its_runs_its_niceness_in_their_own_sessions(tmp_pat
 
 def test_sweep_records_commands_and_refuses_to_reuse_runs_made_with_other_flags(tmp_path):
     out = tmp_path / "sweep"
-    short = ["--script", "ppo_control_lifelong.py", "--envs", "CartPole-v1", "--methods", "adam", "--seeds", "1",
-             "--workers", 1, "--out", out]
+    short = [
+        "--script",
+        "ppo_control_lifelong.py",
+        "--envs",
+        "CartPole-v1",
+        "--methods",
+        "adam",
+        "--seeds",
+        "1",
+        "--workers",
+        1,
+        "--out",
+        out,
+    ]
     flags = ["--num-tasks", "2", "--updates-per-task", "2", "--max-episode-steps", "10", "--no-cuda"]
     tool("sweep.py", *short, "--", *flags)
     run_dir = out / "CartPole-v1" / "adam" / "seed1"
     recorded = json.loads((run_dir / "sweep_command.json").read_text())["command"]
     assert os.path.basename(recorded[1]) == "ppo_control_lifelong.py"
-    assert recorded[2:] == ["--env-id", "CartPole-v1", "--optimizer", "adam", "--seed", "1", "--run-dir", str(run_dir),
-                            *flags]
+    assert recorded[2:] == ["--env-id", "CartPole-v1", "--optimizer", "adam", "--seed", "1", "--run-dir", str(run_dir), *flags]
     assert read_summary(run_dir)["updates"] == 4
     # The same grid with other flags after --: the completed run is not taken as one of it.
     other = list(flags)
@@ -759,8 +920,20 @@ def test_sweep_records_commands_and_refuses_to_reuse_runs_made_with_other_flags(
     over_copy = [f if f != str(out) else results for f in map(str, short)]
     assert "1 completed (skipped)" in tool("sweep.py", *over_copy, "--", *other).stdout
     # A run that fails on a bad flag shows tyro's message, not its box.
-    failed = tool("sweep.py", "--script", "ppo_control_lifelong.py", "--envs", "CartPole-v1", "--methods",
-                  "bad=--optimizer sgd", "--out", out, "--", "--no-cuda", expect_rc=1)
+    failed = tool(
+        "sweep.py",
+        "--script",
+        "ppo_control_lifelong.py",
+        "--envs",
+        "CartPole-v1",
+        "--methods",
+        "bad=--optimizer sgd",
+        "--out",
+        out,
+        "--",
+        "--no-cuda",
+        expect_rc=1,
+    )
     line = next(line for line in failed.stdout.splitlines() if "FAILED" in line)
     assert "invalid choice 'sgd' for argument '--optimizer'" in line, line
 
@@ -774,11 +947,23 @@ def test_sweep_bad_input_fails_at_once(tmp_path):
         (["--methods", "adam_lr", "--learning-rate", "-0.1"], "--learning-rate must be positive, got -0.1"),
         (["--methods", "trac", "--", "stray"], "the flags after --: expected a --flag, got 'stray'"),
     ):
-        result = tool("sweep.py", "--script", "ppo_control_lifelong.py", "--envs", "CartPole-v1",
-                      "--out", tmp_path, *args, expect_rc=1)
+        result = tool(
+            "sweep.py", "--script", "ppo_control_lifelong.py", "--envs", "CartPole-v1", "--out", tmp_path, *args, expect_rc=1
+        )
         assert result.stderr.count("\n") == 1 and result.stderr.startswith("error: ") and message in result.stderr
-    result = tool("sweep.py", "--script", "ppo_procgen_lifelong.py", "--envs", "starpilot", "--methods", "crelu",
-                  "--out", tmp_path, "--dry-run", expect_rc=1)
+    result = tool(
+        "sweep.py",
+        "--script",
+        "ppo_procgen_lifelong.py",
+        "--envs",
+        "starpilot",
+        "--methods",
+        "crelu",
+        "--out",
+        tmp_path,
+        "--dry-run",
+        expect_rc=1,
+    )
     assert "has no --activation" in result.stderr
     assert not os.listdir(tmp_path)
 
@@ -788,10 +973,33 @@ def test_a_second_copy_of_a_running_sweep_leaves_the_live_run_alone(tmp_path):
     # (its stale-file clean-up used to delete the live run's files first).
     out = tmp_path / "sweep"
     run_dir = out / "CartPole-v1" / "adam" / "seed1"
-    args = ["--script", CONTROL, "--envs", "CartPole-v1", "--methods", "adam", "--seeds", "1", "--out", out, "--",
-            "--num-tasks", "2", "--updates-per-task", "5000", "--max-episode-steps", "20", "--no-cuda"]
-    first = subprocess.Popen([sys.executable, os.path.join(EXPERIMENTS, "sweep.py"), *map(str, args)], cwd=REPO,
-                             text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    args = [
+        "--script",
+        CONTROL,
+        "--envs",
+        "CartPole-v1",
+        "--methods",
+        "adam",
+        "--seeds",
+        "1",
+        "--out",
+        out,
+        "--",
+        "--num-tasks",
+        "2",
+        "--updates-per-task",
+        "5000",
+        "--max-episode-steps",
+        "20",
+        "--no-cuda",
+    ]
+    first = subprocess.Popen(
+        [sys.executable, os.path.join(EXPERIMENTS, "sweep.py"), *map(str, args)],
+        cwd=REPO,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     deadline = time.time() + 120
     while not ((run_dir / "metrics.jsonl").exists() and (run_dir / "metrics.jsonl").stat().st_size > 0):
         assert time.time() < deadline and first.poll() is None, "the run never started"
@@ -808,18 +1016,38 @@ def test_a_second_copy_of_a_running_sweep_leaves_the_live_run_alone(tmp_path):
 
 
 def test_flags_after_the_dashes_that_the_grid_sets_are_refused(tmp_path):
-    grid = ["--script", CONTROL, "--envs", "CartPole-v1", "--methods", "adam,adam_lr", "--learning-rate", "0.001",
-            "--seeds", "1-2", "--out", tmp_path / "out", "--dry-run", "--"]
-    for flags, name in ((["--seed", "5"], "--seed"), (["--env-id", "Acrobot-v1"], "--env-id"),
-                        (["--run-dir", tmp_path / "x"], "--run-dir"), (["--optimizer", "trac"], "--optimizer"),
-                        (["--learning-rate=0.1"], "--learning-rate"), (["--resume", tmp_path], "--resume")):
+    grid = [
+        "--script",
+        CONTROL,
+        "--envs",
+        "CartPole-v1",
+        "--methods",
+        "adam,adam_lr",
+        "--learning-rate",
+        "0.001",
+        "--seeds",
+        "1-2",
+        "--out",
+        tmp_path / "out",
+        "--dry-run",
+        "--",
+    ]
+    for flags, name in (
+        (["--seed", "5"], "--seed"),
+        (["--env-id", "Acrobot-v1"], "--env-id"),
+        (["--run-dir", tmp_path / "x"], "--run-dir"),
+        (["--optimizer", "trac"], "--optimizer"),
+        (["--learning-rate=0.1"], "--learning-rate"),
+        (["--resume", tmp_path], "--resume"),
+    ):
         result = tool("sweep.py", *grid, *flags, expect_rc=1)
         assert result.stdout == "" and result.stderr.count("\n") == 1, result.stderr
         assert result.stderr.startswith(f"error: {name} after -- is set by the grid itself (method adam"), result.stderr
     # A flag that the grid leaves alone still goes to every run.
     plan = tool("sweep.py", *grid[:5], "adam", *grid[8:], "--learning-rate", "0.001").stdout.splitlines()
-    assert len(plan) == 2 and all("adam_lr-0.001" in line and line.split("  #")[0].endswith("--learning-rate 0.001")
-                                  for line in plan), plan
+    assert len(plan) == 2 and all(
+        "adam_lr-0.001" in line and line.split("  #")[0].endswith("--learning-rate 0.001") for line in plan
+    ), plan
     assert not (tmp_path / "out").exists()
 
 
@@ -835,14 +1063,16 @@ def test_collect_refuses_to_replace_another_copy_of_a_run(tmp_path):
     (run_dir / "summary.json").write_text(json.dumps({**summary, "cumulative_reward": 1.0}))
     write_run(src, "CartPole-v1", ADAM, 2, [1, 2, 3])
     result = tool("collect.py", src, tmp_path / "dst", expect_rc=1)
-    assert result.stdout == "" and result.stderr == (f"error: {copy} already holds another copy of a run than "
-                                                     f"{run_dir}: nothing copied; move it away to replace it\n")
+    assert result.stdout == "" and result.stderr == (
+        f"error: {copy} already holds another copy of a run than {run_dir}: nothing copied; move it away to replace it\n"
+    )
     assert {path.name: path.read_bytes() for path in copy.iterdir()} == before
     assert sorted(path.name for path in (tmp_path / "dst").iterdir()) == [copy.name]
 
 
-@pytest.mark.parametrize("returns, reason", [([None] * 6, "its runs have no finished episode"),
-                                             ([5] * 6, "every episode_return of its runs is 5")])
+@pytest.mark.parametrize(
+    "returns, reason", [([None] * 6, "its runs have no finished episode"), ([5] * 6, "every episode_return of its runs is 5")]
+)
 def test_normalized_names_the_env_that_cannot_be_normalized(hand_made_runs, returns, reason):
     for method_args, seed in ((ADAM, 1), (TRAC, 1)):
         write_run(hand_made_runs / "pendulum", "Pendulum-v1", method_args, seed, returns)
@@ -854,13 +1084,35 @@ def test_normalized_names_the_env_that_cannot_be_normalized(hand_made_runs, retu
 
 # ---------------------------------------------------------------- W&B sweep, offline
 
+
 def test_wandb_sweep_config_and_entry_point(tmp_path):
     from wandb.sdk.launch.sweeps.utils import create_sweep_command_args, load_sweep_config
 
     out, config_path = tmp_path / "runs", tmp_path / "sweep.yaml"
-    tool("wandb_sweep.py", "--script", "ppo_control_lifelong.py", "--envs", "CartPole-v1,Acrobot-v1", "--methods",
-         "adam,trac,l2init", "wd=--optimizer adam --weight-decay 0.01", "--seeds", "1-3", "--l2-init-coef", 5,
-         "--out", out, "--project", "proj", "--config", config_path, "--", "--num-tasks", "2", "--no-cuda")
+    tool(
+        "wandb_sweep.py",
+        "--script",
+        "ppo_control_lifelong.py",
+        "--envs",
+        "CartPole-v1,Acrobot-v1",
+        "--methods",
+        "adam,trac,l2init",
+        "wd=--optimizer adam --weight-decay 0.01",
+        "--seeds",
+        "1-3",
+        "--l2-init-coef",
+        5,
+        "--out",
+        out,
+        "--project",
+        "proj",
+        "--config",
+        config_path,
+        "--",
+        "--num-tasks",
+        "2",
+        "--no-cuda",
+    )
     config = yaml.safe_load(config_path.read_text())
     assert config == load_sweep_config(str(config_path))  # what `wandb sweep` reads
     assert (config["method"], config["program"], config["project"]) == ("grid", "experiments/wandb_run.py", "proj")
@@ -878,13 +1130,16 @@ def test_wandb_sweep_config_and_entry_point(tmp_path):
         # The agent's expansion of the command macros for one grid point (wandb_agent.py).
         args = {name: {"value": spec["value"]} for name, spec in parameters.items() if "value" in spec}
         args.update({name: {"value": value} for name, value in point.items()})
-        macros = {**create_sweep_command_args({"args": args}), "interpreter": [sys.executable],
-                  "program": [config["program"]], "env": ["/usr/bin/env"]}
+        macros = {
+            **create_sweep_command_args({"args": args}),
+            "interpreter": [sys.executable],
+            "program": [config["program"]],
+            "env": ["/usr/bin/env"],
+        }
         return [part for item in config["command"] for part in macros[item[2:-1]]]
 
     def entry_point(point):
-        result = subprocess.run(agent_command(point) + ["--dry-run"], capture_output=True, text=True, cwd=REPO,
-                                timeout=60)
+        result = subprocess.run(agent_command(point) + ["--dry-run"], capture_output=True, text=True, cwd=REPO, timeout=60)
         assert result.returncode == 0, result.stderr
         return result.stdout.strip()
 
@@ -893,9 +1148,24 @@ def test_wandb_sweep_config_and_entry_point(tmp_path):
     run_dir = str(out / "Acrobot-v1" / "l2init-5" / "seed2")
     assert (state, name) == ("start", "Acrobot-v1/l2init-5/seed2")
     assert shlex.split(command)[1:] == [
-        "ppo_control_lifelong.py", "--env-id", "Acrobot-v1", "--optimizer", "adam",
-        "--l2-init-coef", "5.0", "--seed", "2", "--run-dir", run_dir, "--num-tasks", "2", "--no-cuda",
-        "--track", "--wandb-project-name", "proj"]
+        "ppo_control_lifelong.py",
+        "--env-id",
+        "Acrobot-v1",
+        "--optimizer",
+        "adam",
+        "--l2-init-coef",
+        "5.0",
+        "--seed",
+        "2",
+        "--run-dir",
+        run_dir,
+        "--num-tasks",
+        "2",
+        "--no-cuda",
+        "--track",
+        "--wandb-project-name",
+        "proj",
+    ]
     assert "--weight-decay 0.01 --seed 1" in entry_point({"env": "CartPole-v1", "method": "wd", "seed": 1})
     assert not os.path.exists(out)  # dry runs create nothing
 
@@ -908,14 +1178,17 @@ def test_wandb_sweep_config_and_entry_point(tmp_path):
     (out / "CartPole-v1" / "adam" / "seed1" / "checkpoint.pt").write_bytes(b"")
     printed = entry_point({"env": "CartPole-v1", "method": "adam", "seed": 1})
     assert printed.startswith("resume CartPole-v1/adam/seed1: ")
-    assert shlex.split(printed.split(": ", 1)[1])[2:] == ["--resume", str(out / "CartPole-v1" / "adam" / "seed1"),
-                                                          "--no-cuda"]
+    assert shlex.split(printed.split(": ", 1)[1])[2:] == ["--resume", str(out / "CartPole-v1" / "adam" / "seed1"), "--no-cuda"]
 
 
 def test_flags_of_several_values_and_runs_whose_args_hold_a_list_are_named(monkeypatch):
     # tyro's tuple and list fields take several tokens: --betas 0.9 0.99
     assert sweep.parse_flags(["--betas", "0.9", "0.99", "--layer-norm", "--lr=3", "--no-cuda"]) == {
-        "betas": ["0.9", "0.99"], "layer_norm": True, "lr": "3", "cuda": False}
+        "betas": ["0.9", "0.99"],
+        "layer_norm": True,
+        "lr": "3",
+        "cuda": False,
+    }
     names, custom = sweep.parse_method_specs(["short=--optimizer trac --betas 0.9 0.99"])
     assert names == ["short"] and custom["short"] == "--optimizer trac --betas 0.9 0.99"
     saved = {"optimizer": "trac", "learning_rate": 0.01, "betas": [0.9, 0.99]}  # as summary.json holds it

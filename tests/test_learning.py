@@ -21,9 +21,21 @@ from run_files import ENV, REPO
 # average) it is 28 to 40 at seeds 1-3, and about 10 with the policy loss's sign flipped.
 CARTPOLE_UPDATES = 30
 CARTPOLE = [
-    "--env-id", "CartPole-v1", "--optimizer", "adam", "--num-tasks", "1",
-    "--updates-per-task", str(CARTPOLE_UPDATES), "--max-episode-steps", "100", "--checkpoint-every", "0",
-    "--no-cuda", "--seed", "1",
+    "--env-id",
+    "CartPole-v1",
+    "--optimizer",
+    "adam",
+    "--num-tasks",
+    "1",
+    "--updates-per-task",
+    str(CARTPOLE_UPDATES),
+    "--max-episode-steps",
+    "100",
+    "--checkpoint-every",
+    "0",
+    "--no-cuda",
+    "--seed",
+    "1",
 ]
 WINDOW = 5  # updates, i.e. 10 episodes
 LEARNED_RETURN = 60.0
@@ -38,7 +50,7 @@ def test_cartpole_return_rises_well_above_a_random_policy(tmp_path):
         returns = [json.loads(line)["episode_return"] for line in f]
     assert len(returns) == CARTPOLE_UPDATES and None not in returns  # every update ends its episodes
     # The best window, not the last: Adam at lr 0.01 can collapse after it has learned.
-    best = max(sum(returns[i:i + WINDOW]) / WINDOW for i in range(len(returns) - WINDOW + 1))
+    best = max(sum(returns[i : i + WINDOW]) / WINDOW for i in range(len(returns) - WINDOW + 1))
     assert best > LEARNED_RETURN, f"best {WINDOW}-update mean return {best:.1f}; returns {returns}"
 
 
@@ -129,21 +141,47 @@ runpy.run_path(script, run_name="__main__")
 
 # One update of the tiny sizes of tests/test_ppo_procgen_lifelong.py and tests/test_ppo_atari_lifelong.py.
 # Adam: TRAC's first step leaves the weights where they are (its scale starts at 0).
-ONE_STEP = ["--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1",
-            "--steps-per-task", "64", "--num-tasks", "1", "--optimizer", "adam", "--ent-coef", "0",
-            "--checkpoint-every", "0", "--no-cuda"]
+ONE_STEP = [
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "32",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "1",
+    "--steps-per-task",
+    "64",
+    "--num-tasks",
+    "1",
+    "--optimizer",
+    "adam",
+    "--ent-coef",
+    "0",
+    "--checkpoint-every",
+    "0",
+    "--no-cuda",
+]
 VISION = {
     "ppo_procgen_lifelong.py": ["--env-id", "chaser"],
-    "ppo_atari_lifelong.py": ["--games", "UpNDown,Galaxian", "--max-episode-frames", "128",
-                              "--preprocessing", "deepmind"],
+    "ppo_atari_lifelong.py": ["--games", "UpNDown,Galaxian", "--max-episode-frames", "128", "--preprocessing", "deepmind"],
 }
 
 
 @pytest.mark.parametrize("script", sorted(VISION))
 def test_first_step_follows_the_policy_gradient_of_the_advantages(script, tmp_path):
     report_path = tmp_path / "first_step.json"
-    command = [sys.executable, "-c", HARNESS, str(REPO / script), str(report_path),
-               *VISION[script], *ONE_STEP, "--run-dir", str(tmp_path / "run")]
+    command = [
+        sys.executable,
+        "-c",
+        HARNESS,
+        str(REPO / script),
+        str(report_path),
+        *VISION[script],
+        *ONE_STEP,
+        "--run-dir",
+        str(tmp_path / "run"),
+    ]
     result = subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     report = json.loads(report_path.read_text())

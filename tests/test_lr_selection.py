@@ -15,7 +15,7 @@ ENVS = ("Acrobot-v1", "CartPole-v1", "LunarLander-v3")  # the tables' order
 # Each run: 6 updates (2 tasks of 3) at one episode return, so its cumulative reward is 6 times it.
 # {env: {lr: per-update return at seeds 1, 2, 3}}; lr 0.01 is the script's default, the method `adam`.
 ADAM_RETURNS = {
-    "CartPole-v1": {0.01: [10, 20, 30], 1e-3: [40, 10, 40], 1e-4: [20, 35, 20]},      # means 20, 30, 25
+    "CartPole-v1": {0.01: [10, 20, 30], 1e-3: [40, 10, 40], 1e-4: [20, 35, 20]},  # means 20, 30, 25
     "Acrobot-v1": {0.01: [-50, -50, -50], 1e-3: [-40, -60, -20], 1e-4: [-30, -30, -30]},  # -50, -40, -30
     "LunarLander-v3": {0.01: [-10, -10, -10], 1e-3: [-20, -5, -20], 1e-4: [-30, -30, -30]},  # -10, -15, -30
 }
@@ -110,10 +110,16 @@ def test_leave_one_env_out_by_hand(data):
 
 def test_a_pick_rerun_at_more_seeds_is_scored_on_the_sweeps_seeds(data):
     by_seed = data["CartPole-v1"]["adam"][1e-4]
-    extra = {**data["CartPole-v1"], "adam": {**data["CartPole-v1"]["adam"], 1e-4: {
-        **by_seed, 4: dataclasses.replace(by_seed[1], seed=4, rows=[{"update": 1, "episode_return": 1000.0}])}}}
-    _, rows = markdown_rows(lr_selection.leave_one_env_out_table({**data, "CartPole-v1": extra}, list(ENVS), 1.0, 2),
-                            "### Leave one env out")
+    extra = {
+        **data["CartPole-v1"],
+        "adam": {
+            **data["CartPole-v1"]["adam"],
+            1e-4: {**by_seed, 4: dataclasses.replace(by_seed[1], seed=4, rows=[{"update": 1, "episode_return": 1000.0}])},
+        },
+    }
+    _, rows = markdown_rows(
+        lr_selection.leave_one_env_out_table({**data, "CartPole-v1": extra}, list(ENVS), 1.0, 2), "### Leave one env out"
+    )
     assert rows["CartPole-v1"][2:4] == ["150.00 ± 30.00 (3)", "180.00 ± 0.00 (3)"]  # seed 4 (1000) left out
 
 
@@ -122,15 +128,33 @@ def test_seed_splits_by_hand(data):
     # CartPole: picked on seeds {1, 2} -> 1e-4 (means 15, 25, 27.5 a step), scored on seed 3: 120, TRAC 180, -60;
     # {1, 3} -> 1e-3 (20, 40, 20), on seed 2: 60, -120; {2, 3} -> 1e-4 (25, 25, 27.5), on seed 1: 120, -60.
     # In-sample: 1e-3 on seeds 1-3, 240, 60, 240 against 180 each: +0.
-    assert rows["CartPole-v1"] == ["3", "0.001: 1, 0.0001: 2", "100.00 [60.00, 120.00]", "-80.00 [-120.00, -60.00]",
-                                   "0 of 3", "0.001: +0.00"]
+    assert rows["CartPole-v1"] == [
+        "3",
+        "0.001: 1, 0.0001: 2",
+        "100.00 [60.00, 120.00]",
+        "-80.00 [-120.00, -60.00]",
+        "0 of 3",
+        "0.001: +0.00",
+    ]
     # Acrobot: every split picks 1e-4 ({1, 3} ties 1e-3 and 1e-4 at -30 a step: the smaller), -180 on every seed,
     # against TRAC's -240 (seed 3), -210 (seed 2), -270 (seed 1).
-    assert rows["Acrobot-v1"] == ["3", "0.0001: 3", "-180.00 [-180.00, -180.00]", "+60.00 [+30.00, +90.00]",
-                                  "3 of 3", "0.0001: +60.00"]
+    assert rows["Acrobot-v1"] == [
+        "3",
+        "0.0001: 3",
+        "-180.00 [-180.00, -180.00]",
+        "+60.00 [+30.00, +90.00]",
+        "3 of 3",
+        "0.0001: +60.00",
+    ]
     # LunarLander: 0.01 every time, -60 against -96, -48, -72.
-    assert rows["LunarLander-v3"] == ["3", "0.01: 3", "-60.00 [-60.00, -60.00]", "+12.00 [-12.00, +36.00]",
-                                      "2 of 3", "0.01: +12.00"]
+    assert rows["LunarLander-v3"] == [
+        "3",
+        "0.01: 3",
+        "-60.00 [-60.00, -60.00]",
+        "+12.00 [-12.00, +36.00]",
+        "2 of 3",
+        "0.01: +12.00",
+    ]
 
 
 def test_random_lr_by_hand(data):

@@ -17,8 +17,7 @@ import torch
 from run_files import ENV, REPO, finish, read_metrics
 
 SCRIPT = os.path.join(REPO, "ppo_control_lifelong.py")
-TINY = ["--num-tasks", "3", "--updates-per-task", "1", "--max-episode-steps", "20", "--checkpoint-every", "1",
-        "--no-cuda"]
+TINY = ["--num-tasks", "3", "--updates-per-task", "1", "--max-episode-steps", "20", "--checkpoint-every", "1", "--no-cuda"]
 SEED, OTHER_SEED = 3, 4
 RUNS = {"adam": SEED, "trac": SEED, "mechanic": SEED, "adam-other-seed": OTHER_SEED}
 
@@ -27,10 +26,26 @@ RUNS = {"adam": SEED, "trac": SEED, "mechanic": SEED, "adam-other-seed": OTHER_S
 def runs(tmp_path_factory):
     """{name: (metrics rows, checkpoint)} of the four tiny runs, made at once."""
     root = tmp_path_factory.mktemp("paired")
-    processes = {name: subprocess.Popen(
-        [sys.executable, SCRIPT, "--optimizer", name.split("-")[0], "--seed", str(seed),
-         "--run-dir", str(root / name), *TINY], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
-        for name, seed in RUNS.items()}
+    processes = {
+        name: subprocess.Popen(
+            [
+                sys.executable,
+                SCRIPT,
+                "--optimizer",
+                name.split("-")[0],
+                "--seed",
+                str(seed),
+                "--run-dir",
+                str(root / name),
+                *TINY,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=ENV,
+        )
+        for name, seed in RUNS.items()
+    }
     out = {}
     for name, process in processes.items():
         rc, stdout, stderr = finish(process)

@@ -19,15 +19,24 @@ SCRIPT = os.path.join(REPO, "ppo_atari_lifelong.py")
 # Two 6-action games that score within a few steps of random play (in multiples of 10 points);
 # 128-frame (32-step) episodes, so that episodes end inside every 32-step rollout.
 TINY = [
-    "--games", "UpNDown,Galaxian",
-    "--num-tasks", "2",
-    "--num-envs", "2",
-    "--num-steps", "32",
-    "--num-minibatches", "2",
-    "--update-epochs", "1",
-    "--steps-per-task", "128",
-    "--max-episode-frames", "128",
-    "--preprocessing", "deepmind",  # 84x84 frames: fast on a CPU (the default is tested on its own below)
+    "--games",
+    "UpNDown,Galaxian",
+    "--num-tasks",
+    "2",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "32",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "1",
+    "--steps-per-task",
+    "128",
+    "--max-episode-frames",
+    "128",
+    "--preprocessing",
+    "deepmind",  # 84x84 frames: fast on a CPU (the default is tested on its own below)
     "--no-cuda",
 ]
 BATCH = 64
@@ -143,13 +152,14 @@ def test_resume_without_checkpoint_fails_fast(tmp_path):
 # that the game schedule comes through an interruption.
 def test_sigint_then_resume_completes_without_gaps(tmp_path):
     stop_signal, run_dir = signal.SIGINT, str(tmp_path / "run")
-    flags = [*TINY, "--optimizer", "trac", "--checkpoint-every", "0", "--reward-processing", "normalize",
-             "--run-dir", run_dir]
+    flags = [*TINY, "--optimizer", "trac", "--checkpoint-every", "0", "--reward-processing", "normalize", "--run-dir", run_dir]
     # 3 tasks of 3 updates: the third task cycles back to the first game.
     flags[flags.index("--steps-per-task") + 1] = "192"
     flags[flags.index("--num-tasks") + 1] = "3"
     total_updates = 9
-    process = subprocess.Popen([sys.executable, SCRIPT, *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=REPO)
+    process = subprocess.Popen(
+        [sys.executable, SCRIPT, *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=REPO
+    )
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
     deadline = time.time() + 240
     while time.time() < deadline and process.poll() is None:
@@ -251,8 +261,13 @@ def test_the_official_pipeline_by_default(tmp_path):
     args = script.Args(num_envs=2)
     assert script.OBS_SHAPES[args.preprocessing] == (1, 210, 160, 3)
     settings = script.PREPROCESSING[args.preprocessing]
-    assert (settings["repeat_action_probability"], settings["noop_max"], settings["use_fire_reset"],
-            settings["maxpool"], settings["frameskip"]) == (0.25, 0, False, False, 4)
+    assert (
+        settings["repeat_action_probability"],
+        settings["noop_max"],
+        settings["use_fire_reset"],
+        settings["maxpool"],
+        settings["frameskip"],
+    ) == (0.25, 0, False, False, 4)
     assert (args.gamma, args.reward_processing) == (0.999, "raw")
     envs, obs = script.make_envs("qbert", args, np.random.default_rng(0))
     assert obs.shape == (2, 1, 210, 160, 3) and obs.dtype == np.uint8
@@ -280,8 +295,9 @@ def test_warm_start_wraps_a_fresh_adam_unless_told_to_keep_it(tmp_path):
     # warm-started Adam (eps 1e-5, its step count running on) with --no-warmstart-fresh-adam.
     flags = [*TINY, "--optimizer", "trac", "--warmstart-steps", str(BATCH)]
     fresh = subprocess.Popen([sys.executable, SCRIPT, *flags, "--run-dir", str(tmp_path / "fresh")], env=ENV, cwd=REPO)
-    kept = subprocess.Popen([sys.executable, SCRIPT, *flags, "--no-warmstart-fresh-adam", "--run-dir",
-                             str(tmp_path / "kept")], env=ENV, cwd=REPO)
+    kept = subprocess.Popen(
+        [sys.executable, SCRIPT, *flags, "--no-warmstart-fresh-adam", "--run-dir", str(tmp_path / "kept")], env=ENV, cwd=REPO
+    )
     assert fresh.wait(timeout=300) == 0 and kept.wait(timeout=300) == 0
     steps_per_update = 1 * 2  # 1 epoch x 2 minibatches
     for name, steps, eps in (("fresh", (UPDATES - 1) * steps_per_update, 1e-8), ("kept", UPDATES * steps_per_update, 1e-5)):
@@ -361,8 +377,14 @@ def test_reset_every_rollout_restarts_the_games_and_splices_the_returns(tmp_path
     for flag, value in (("--max-episode-frames", "144"), ("--num-steps", "64"), ("--steps-per-task", "256")):
         flags[flags.index(flag) + 1] = value
     events_path = str(tmp_path / "events.json")
-    result = subprocess.run([sys.executable, "-c", RECORDING_RUN, SCRIPT, *flags], capture_output=True, text=True,
-                            timeout=300, env={**ENV, "EVENTS": events_path}, cwd=REPO)
+    result = subprocess.run(
+        [sys.executable, "-c", RECORDING_RUN, SCRIPT, *flags],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**ENV, "EVENTS": events_path},
+        cwd=REPO,
+    )
     assert result.returncode == 0, result.stderr
     with open(events_path) as f:
         events = json.load(f)

@@ -35,8 +35,7 @@ def command(run_dir, flags):
 
 
 def run(run_dir, flags, expect_rc=0):
-    result = subprocess.run(command(run_dir, flags), capture_output=True, text=True, timeout=600, cwd=REPO,
-                            env=ENV)
+    result = subprocess.run(command(run_dir, flags), capture_output=True, text=True, timeout=600, cwd=REPO, env=ENV)
     assert result.returncode == expect_rc, result.stderr[-3000:]
     return result
 
@@ -116,8 +115,25 @@ def test_cartpole_adam_sees_the_same_tasks(reference_run, adam_run):
 
 
 def test_acrobot_adam_crelu_layer_norm_l2_init(adam_run, tmp_path):
-    run(tmp_path, ["--env-id", "Acrobot-v1", "--optimizer", "adam", "--activation", "crelu", "--layer-norm",
-                   "--l2-init-coef", "100", "--num-tasks", "2", "--updates-per-task", "2"] + TINY)
+    run(
+        tmp_path,
+        [
+            "--env-id",
+            "Acrobot-v1",
+            "--optimizer",
+            "adam",
+            "--activation",
+            "crelu",
+            "--layer-norm",
+            "--l2-init-coef",
+            "100",
+            "--num-tasks",
+            "2",
+            "--updates-per-task",
+            "2",
+        ]
+        + TINY,
+    )
     rows, summary = check_summary_matches_metrics(tmp_path, 2, 2)
     assert summary["env_id"] == "Acrobot-v1" and summary["final_scale"] is None
     assert rows[0]["obs_offset"] == [0.0] * 6 and any(x != 0 for x in rows[2]["obs_offset"])
@@ -139,9 +155,28 @@ def test_acrobot_adam_crelu_layer_norm_l2_init(adam_run, tmp_path):
 
 
 def test_acrobot_trac_weight_decay_uniform_shift(tmp_path):
-    run(tmp_path, ["--env-id", "Acrobot-v1", "--optimizer", "trac", "--weight-decay", "0.5", "--activation", "relu",
-                   "--shift-distribution", "uniform", "--shift-scale", "0.5",
-                   "--num-tasks", "3", "--updates-per-task", "1"] + TINY)
+    run(
+        tmp_path,
+        [
+            "--env-id",
+            "Acrobot-v1",
+            "--optimizer",
+            "trac",
+            "--weight-decay",
+            "0.5",
+            "--activation",
+            "relu",
+            "--shift-distribution",
+            "uniform",
+            "--shift-scale",
+            "0.5",
+            "--num-tasks",
+            "3",
+            "--updates-per-task",
+            "1",
+        ]
+        + TINY,
+    )
     rows, _ = check_summary_matches_metrics(tmp_path, 3, 1)
     assert all(math.isfinite(row["scale"]) for row in rows)
     offsets = np.array([row["obs_offset"] for row in rows])
@@ -160,8 +195,21 @@ def optimizer_steps(rows, first_update):
 
 
 def test_lunarlander_trac_reset_on_shift(reference_run, tmp_path):
-    run(tmp_path, ["--env-id", "LunarLander-v3", "--optimizer", "trac", "--reset-on-shift",
-                   "--num-tasks", "2", "--updates-per-task", "2"] + TINY)
+    run(
+        tmp_path,
+        [
+            "--env-id",
+            "LunarLander-v3",
+            "--optimizer",
+            "trac",
+            "--reset-on-shift",
+            "--num-tasks",
+            "2",
+            "--updates-per-task",
+            "2",
+        ]
+        + TINY,
+    )
     rows, summary = check_summary_matches_metrics(tmp_path, 2, 2)
     assert summary["env_id"] == "LunarLander-v3" and all(math.isfinite(row["scale"]) for row in rows)
     assert len(rows[0]["obs_offset"]) == 8
@@ -178,8 +226,25 @@ def test_lunarlander_trac_reset_on_shift(reference_run, tmp_path):
 
 
 def test_lunarlander_adam_plasticity_injection_fixed_length_rollouts(tmp_path):
-    run(tmp_path, ["--env-id", "LunarLander-v3", "--optimizer", "adam", "--plasticity-injection", "--shift", "none",
-                   "--num-steps", "32", "--num-tasks", "3", "--updates-per-task", "2"] + TINY)
+    run(
+        tmp_path,
+        [
+            "--env-id",
+            "LunarLander-v3",
+            "--optimizer",
+            "adam",
+            "--plasticity-injection",
+            "--shift",
+            "none",
+            "--num-steps",
+            "32",
+            "--num-tasks",
+            "3",
+            "--updates-per-task",
+            "2",
+        ]
+        + TINY,
+    )
     rows, summary = check_summary_matches_metrics(tmp_path, 3, 2)
     assert summary["final_scale"] is None and all(row["scale"] is None for row in rows)
     assert all(row["batch_size"] == 64 for row in rows)  # 32 steps x 2 envs, whatever the episodes do
@@ -193,8 +258,25 @@ def test_lunarlander_adam_plasticity_injection_fixed_length_rollouts(tmp_path):
 
 
 def test_cartpole_trac_warmstart_gravity_shift(tmp_path):
-    result = run(tmp_path, ["--env-id", "CartPole-v1", "--optimizer", "trac", "--warmstart-updates", "3",
-                            "--shift", "gravity", "--num-tasks", "3", "--updates-per-task", "2"] + TINY + ["--cuda"])
+    result = run(
+        tmp_path,
+        [
+            "--env-id",
+            "CartPole-v1",
+            "--optimizer",
+            "trac",
+            "--warmstart-updates",
+            "3",
+            "--shift",
+            "gravity",
+            "--num-tasks",
+            "3",
+            "--updates-per-task",
+            "2",
+        ]
+        + TINY
+        + ["--cuda"],
+    )
     if not torch.cuda.is_available():
         assert "notice: CUDA not available, running on CPU" in result.stderr
     rows, _ = check_summary_matches_metrics(tmp_path, 3, 2)
@@ -235,8 +317,12 @@ def test_bad_flags_fail_fast_with_one_line(tmp_path):
     (tmp_path / "empty").mkdir()
     cases = [["--num-tasks", "0"], ["--resume", str(tmp_path / "empty")]]
     start = time.time()
-    processes = [subprocess.Popen(command(tmp_path / f"bad{i}", flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  text=True, cwd=REPO) for i, flags in enumerate(cases)]
+    processes = [
+        subprocess.Popen(
+            command(tmp_path / f"bad{i}", flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO
+        )
+        for i, flags in enumerate(cases)
+    ]
     for i, (flags, process) in enumerate(zip(cases, processes)):
         _, stderr = process.communicate(timeout=300)
         assert process.returncode != 0, flags
@@ -257,12 +343,14 @@ def wait_for_lines(path, count, process, timeout=300):
     raise AssertionError(f"{path} never reached {count} lines")
 
 
-@pytest.mark.parametrize("stop_signal, track", [(signal.SIGINT, False), (signal.SIGTERM, True)],
-                         ids=["SIGINT", "SIGTERM with W&B"])
+@pytest.mark.parametrize(
+    "stop_signal, track", [(signal.SIGINT, False), (signal.SIGTERM, True)], ids=["SIGINT", "SIGTERM with W&B"]
+)
 def test_ctrl_c_or_sigterm_then_resume_matches_uninterrupted(stop_signal, track, reference_run, tmp_path):
     flags = REFERENCE + ["--checkpoint-every", "0"] + (["--track"] if track else [])
-    process = subprocess.Popen(command(tmp_path, flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               cwd=REPO, env=ENV)
+    process = subprocess.Popen(
+        command(tmp_path, flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV
+    )
     wait_for_lines(tmp_path / "metrics.jsonl", 1, process)
     process.send_signal(stop_signal)
     process.communicate(timeout=300)
@@ -282,8 +370,12 @@ def test_ctrl_c_or_sigterm_then_resume_matches_uninterrupted(stop_signal, track,
 
 
 def test_hard_kill_then_resume_from_periodic_checkpoint(reference_run, tmp_path):
-    process = subprocess.Popen(command(tmp_path, REFERENCE + ["--checkpoint-every", "4"]), stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL, cwd=REPO)
+    process = subprocess.Popen(
+        command(tmp_path, REFERENCE + ["--checkpoint-every", "4"]),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=REPO,
+    )
     wait_for_lines(tmp_path / "metrics.jsonl", 6, process)
     process.kill()
     process.wait(timeout=60)
@@ -298,6 +390,7 @@ def test_hard_kill_then_resume_from_periodic_checkpoint(reference_run, tmp_path)
 
 # The script's pieces, imported (its run is under __main__).
 
+
 def test_plasticity_injection_leaves_outputs_unchanged():
     torch.manual_seed(0)
     args = script.Args()
@@ -308,7 +401,8 @@ def test_plasticity_injection_leaves_outputs_unchanged():
     assert torch.allclose(agent.policy(x), before[0], atol=1e-6)
     assert torch.allclose(agent.value(x), before[1], atol=1e-6)
     fresh = sum(p.numel() for p in script.make_mlp(4, 2, args).parameters()) + sum(
-        p.numel() for p in script.make_mlp(4, 1, args).parameters())
+        p.numel() for p in script.make_mlp(4, 1, args).parameters()
+    )
     assert sum(p.numel() for p in agent.trainable_parameters()) == fresh
 
 
@@ -350,16 +444,17 @@ def test_reward_to_go_is_the_reference_codes_value_target():
     truncated = 4 + gamma * 100
     assert returns[:, 1].tolist() == [1 + gamma * (2 + gamma * truncated), 2 + gamma * truncated, truncated, 8]
     # Unlike the lambda-return, it does not depend on V anywhere else: values enter only at the cuts.
-    other = script.discounted_reward_to_go(rewards, next_values * torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 1.0],
-                                                                                [1.0, 0.0]]),
-                                           terminated, dones, gamma)
+    other = script.discounted_reward_to_go(
+        rewards, next_values * torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0]]), terminated, dones, gamma
+    )
     assert torch.equal(other, returns)
 
 
 def assert_killed_run_resumes_bit_for_bit(run_dir, flags, rows):
     """Kill -9 the run of these flags after its checkpoint at update 2, resume it: the rows of the uninterrupted run."""
-    process = subprocess.Popen(command(run_dir, flags + ["--checkpoint-every", "2"]), stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL, cwd=REPO)
+    process = subprocess.Popen(
+        command(run_dir, flags + ["--checkpoint-every", "2"]), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO
+    )
     wait_for_lines(run_dir / "metrics.jsonl", 3, process)
     process.kill()
     process.wait(timeout=60)
@@ -384,8 +479,16 @@ def test_mechanic_logs_its_scale_and_resumes_bit_for_bit(store_delta, tmp_path):
 
 
 def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resumes_bit_for_bit(tmp_path):
-    flags = ["--env-id", "LunarLander-v3", "--optimizer", "trac-official", "--num-tasks", "2", "--updates-per-task",
-             "3"] + TINY
+    flags = [
+        "--env-id",
+        "LunarLander-v3",
+        "--optimizer",
+        "trac-official",
+        "--num-tasks",
+        "2",
+        "--updates-per-task",
+        "3",
+    ] + TINY
     run(tmp_path / "whole", flags)
     rows, summary = check_summary_matches_metrics(tmp_path / "whole", 2, 3)
     assert summary["optimizer"] == "trac-official" and summary["code"]["packages"]["trac-optimizer"] == "0.0.2"
@@ -426,8 +529,20 @@ def test_trac_betas_and_eps_reach_trac_in_every_construction(tmp_path):
 
 
 def test_learning_rate_0_is_a_frozen_initial_policy(tmp_path):
-    flags = ["--env-id", "Acrobot-v1", "--optimizer", "adam", "--learning-rate", "0", "--num-tasks", "2",
-             "--updates-per-task", "2", "--seed", "3"] + TINY
+    flags = [
+        "--env-id",
+        "Acrobot-v1",
+        "--optimizer",
+        "adam",
+        "--learning-rate",
+        "0",
+        "--num-tasks",
+        "2",
+        "--updates-per-task",
+        "2",
+        "--seed",
+        "3",
+    ] + TINY
     run(tmp_path / "frozen", flags)
     torch.manual_seed(3)  # as the script, before it builds the networks
     initial = script.Agent(6, 3, script.Args(env_id="Acrobot-v1")).state_dict()

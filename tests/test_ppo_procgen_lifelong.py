@@ -33,8 +33,19 @@ NUM_ENVS, NUM_STEPS = 2, 32
 BATCH = NUM_ENVS * NUM_STEPS
 UPDATES_PER_TASK, NUM_TASKS = 3, 2
 TINY = [
-    "--env-id", GAME, "--num-envs", str(NUM_ENVS), "--num-steps", str(NUM_STEPS), "--num-minibatches", "2",
-    "--steps-per-task", str(BATCH * UPDATES_PER_TASK), "--num-tasks", str(NUM_TASKS), "--no-cuda",
+    "--env-id",
+    GAME,
+    "--num-envs",
+    str(NUM_ENVS),
+    "--num-steps",
+    str(NUM_STEPS),
+    "--num-minibatches",
+    "2",
+    "--steps-per-task",
+    str(BATCH * UPDATES_PER_TASK),
+    "--num-tasks",
+    str(NUM_TASKS),
+    "--no-cuda",
 ]
 # The runs go two or more at a time on a 2-core machine; one intra-op thread each keeps torch's
 # thread pool from spinning against the other process (and against itself when cores are shared).
@@ -43,7 +54,11 @@ TINY = [
 def start(run_dir, *flags):
     return subprocess.Popen(
         [sys.executable, str(SCRIPT), *flags, "--run-dir", str(run_dir)],
-        cwd=run_dir.parent, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=run_dir.parent,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
 
 
@@ -79,8 +94,9 @@ def check_run(run_dir, rows, summary, optimizer, completed=True):
     assert math.isclose(summary["cumulative_reward"], cumulative_reward(rows), rel_tol=1e-9, abs_tol=1e-9)
     expected = task_mean_returns(rows, NUM_TASKS)  # None for a task without a finished episode
     assert [mean is None for mean in summary["task_mean_return"]] == [mean is None for mean in expected]
-    assert all(math.isclose(got, mean, rel_tol=1e-9) for got, mean in zip(summary["task_mean_return"], expected)
-               if mean is not None)
+    assert all(
+        math.isclose(got, mean, rel_tol=1e-9) for got, mean in zip(summary["task_mean_return"], expected) if mean is not None
+    )
     assert summary["final_scale"] == rows[-1]["scale"]
     assert summary["wall_time_s"] > 0 and summary["sps"] > 0
     assert summary["args"]["num_envs"] == NUM_ENVS and summary["args"]["env_id"] == GAME
@@ -129,8 +145,7 @@ def test_env_levels_differ_and_rebuilding_does_not_leak():
 def test_trac_warmstart_runs_are_deterministic_and_consistent(tmp_path):
     run_a, run_b, run_official = tmp_path / "a", tmp_path / "b", tmp_path / "official"
     flags = [*TINY, "--optimizer", "trac", "--warmstart-steps", str(BATCH)]
-    processes = [start(run_a, *flags), start(run_b, *flags),
-                 start(run_official, *flags, "--normalizer-reset-every-rollout")]
+    processes = [start(run_a, *flags), start(run_b, *flags), start(run_official, *flags, "--normalizer-reset-every-rollout")]
     fingerprints = {20: first_frame_fingerprint(20), 21: first_frame_fingerprint(21)}
     for process in processes:
         rc, stdout, stderr = finish(process)
@@ -174,8 +189,7 @@ def test_trac_warmstart_runs_are_deterministic_and_consistent(tmp_path):
 
 
 def test_adam_run_and_bad_flags_fail_fast(tmp_path):
-    adam = start(tmp_path / "adam", *TINY, "--optimizer", "adam", "--distribution-mode", "hard",
-                 "--reward-processing", "raw")
+    adam = start(tmp_path / "adam", *TINY, "--optimizer", "adam", "--distribution-mode", "hard", "--reward-processing", "raw")
     bad_flags = {
         "game": ["--env-id", "pong"],
         "minibatches": ["--num-envs", "2", "--num-steps", "5", "--num-minibatches", "4"],
@@ -210,8 +224,16 @@ def test_adam_run_and_bad_flags_fail_fast(tmp_path):
 def test_sigterm_with_wandb_then_resume_completes_the_schedule(tmp_path):
     stop_signal, track, run_dir = signal.SIGTERM, True, tmp_path / "run"
     updates_per_task = 4
-    flags = [*TINY, "--steps-per-task", str(BATCH * updates_per_task), "--optimizer", "trac",
-             "--checkpoint-every", "0", "--track"]
+    flags = [
+        *TINY,
+        "--steps-per-task",
+        str(BATCH * updates_per_task),
+        "--optimizer",
+        "trac",
+        "--checkpoint-every",
+        "0",
+        "--track",
+    ]
     process = start(run_dir, *flags)
     metrics = run_dir / "metrics.jsonl"
     deadline = time.time() + 90

@@ -449,6 +449,7 @@ def test_closure_is_evaluated_and_returned():
 
 # ---------------------------------------------------------------- what users do to an optimizer
 
+
 def test_param_groups_stay_the_bases_after_load_state_dict():
     model = make_model()
     optimizer = TRAC(torch.optim.Adam(model.parameters(), lr=1e-2))

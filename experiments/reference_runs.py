@@ -1,0 +1,120 @@
+"""Tiny runs of every mode of the three scripts, to check that a change for readers moves no number.
+
+    python experiments/reference_runs.py --out /tmp/before        # at the previous commit
+    python experiments/reference_runs.py --out /tmp/after         # at the new one
+    python experiments/reference_runs.py --compare /tmp/before /tmp/after
+
+--compare prints one line per run (SAME, or the first row and field that differ) and exits 1 if any differs.
+Timing fields (sps and the per-phase seconds) are left out: they differ between two runs of one seed.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TIMING_FIELDS = ("sps", "env_time_s", "inference_time_s", "update_time_s")
+CONTROL = [
+    "ppo_control_lifelong.py",
+    "--env-id",
+    "CartPole-v1",
+    "--num-tasks",
+    "2",
+    "--updates-per-task",
+    "5",
+    "--max-episode-steps",
+    "50",
+]
+PROCGEN = [
+    "ppo_procgen_lifelong.py",
+    "--env-id",
+    "chaser",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "16",
+    "--num-minibatches",
+    "2",
+    "--steps-per-task",
+    "96",
+    "--num-tasks",
+    "2",
+]
+ATARI = [
+    "ppo_atari_lifelong.py",
+    "--games",
+    "UpNDown,Galaxian",
+    "--num-tasks",
+    "2",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "16",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "1",
+    "--steps-per-task",
+    "96",
+    "--max-episode-frames",
+    "64",
+]
+RUNS = {
+    "control-adam": CONTROL + ["--optimizer", "adam"],
+    "control-trac": CONTROL + ["--optimizer", "trac"],
+    "control-trac-official": CONTROL + ["--optimizer", "trac-official"],
+    "control-mechanic": CONTROL + ["--optimizer", "mechanic"],
+    "control-frozen": CONTROL + ["--optimizer", "adam", "--learning-rate", "0"],
+    "control-trac-flags": CONTROL + ["--optimizer", "trac", "--trac-betas", "0.9,0.99", "--trac-eps", "1e-4"],
+    "control-layernorm-l2": CONTROL + ["--layer-norm", "--l2-init-coef", "0.01", "--activation", "crelu"],
+    "control-warmstart": CONTROL + ["--optimizer", "trac", "--warmstart-updates", "3"],
+    "procgen-adam": PROCGEN + ["--optimizer", "adam"],
+    "procgen-trac": PROCGEN + ["--optimizer", "trac"],
+    "atari-adam": ATARI + ["--optimizer", "adam"],
+    "atari-trac": ATARI + ["--optimizer", "trac"],
+}
+
+
+def run(name: str, out: str) -> str:
+    script, *flags = RUNS[name]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, os.path.join(REPO, script), *flags, "--no-cuda", "--run-dir", os.path.join(out, name)]
+    result = subprocess.run(command, env=env, capture_output=True, text=True)
+    return f"{name}: {'ok' if result.returncode == 0 else 'FAILED ' + result.stderr.strip()[-500:]}"
+
+
+def untimed_rows(run_dir: str) -> list:
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [{k: v for k, v in json.loads(line).items() if k not in TIMING_FIELDS} for line in f]
+
+
+def compare(before: str, after: str) -> bool:
+    same = True
+    for name in RUNS:
+        a, b = untimed_rows(os.path.join(before, name)), untimed_rows(os.path.join(after, name))
+        diff = next(((i, k) for i, (x, y) in enumerate(zip(a, b)) for k in {*x, *y} if x.get(k) != y.get(k)), None)
+        if len(a) != len(b) or diff:
+            same = False
+            print(f"{name}: DIFFERENT ({len(a)} vs {len(b)} rows; first difference: row, field {diff})")
+        else:
+            print(f"{name}: SAME ({len(a)} rows)")
+    return same
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", help="a new dir for the runs")
+    parser.add_argument("--compare", nargs=2, metavar=("BEFORE", "AFTER"))
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    if args.compare:
+        sys.exit(0 if compare(*args.compare) else 1)
+    if not args.out or os.path.exists(args.out):
+        parser.error("--out must name a dir that does not exist yet")
+    os.makedirs(args.out)
+    with ThreadPoolExecutor(args.workers) as pool:
+        for line in pool.map(lambda name: run(name, args.out), RUNS):
+            print(line, flush=True)
