@@ -21,59 +21,10 @@ import time
 import pytest
 import torch
 
-from run_files import ENV, REPO, finish, read_metrics, read_summary, untimed
+from run_files import ENV, REPO, SCRIPTS, TINY, TINY_UPDATES, finish, read_metrics, read_summary, run, start, untimed
 
-SCRIPTS = ("ppo_control_lifelong.py", "ppo_procgen_lifelong.py", "ppo_atari_lifelong.py")
 BLOCK_START = "# Run bookkeeping: run dir, metrics, checkpoint, resume, signals, summary, W&B."
 BLOCK_END = "# End of the run bookkeeping."
-# Tiny runs of 2 tasks x 3 updates each.
-TINY = {
-    "ppo_control_lifelong.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-tasks",
-        "2",
-        "--updates-per-task",
-        "3",
-        "--max-episode-steps",
-        "20",
-    ],
-    "ppo_procgen_lifelong.py": [
-        "--env-id",
-        "chaser",
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "16",
-        "--num-minibatches",
-        "2",
-        "--steps-per-task",
-        "96",
-        "--num-tasks",
-        "2",
-    ],
-    "ppo_atari_lifelong.py": [
-        "--games",
-        "UpNDown,Galaxian",
-        "--num-tasks",
-        "2",
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "16",
-        "--num-minibatches",
-        "2",
-        "--update-epochs",
-        "1",
-        "--steps-per-task",
-        "96",
-        "--max-episode-frames",
-        "64",
-        "--preprocessing",
-        "deepmind",
-    ],
-}
-UPDATES = 6
 # Flags of a size no machine here holds: a million envs (a task long enough for their batch).
 HUGE = {
     "ppo_control_lifelong.py": ["--num-envs", "1000000"],
@@ -82,25 +33,9 @@ HUGE = {
 }
 LONG_WARM_START = {
     "ppo_control_lifelong.py": ["--warmstart-updates", "6"],
-    "ppo_procgen_lifelong.py": ["--warmstart-steps", "192"],
-    "ppo_atari_lifelong.py": ["--warmstart-steps", "192"],
+    "ppo_procgen_lifelong.py": ["--warmstart-steps", "384"],
+    "ppo_atari_lifelong.py": ["--warmstart-steps", "384"],
 }
-
-
-def command(script, *flags):
-    return [sys.executable, os.path.join(REPO, script), *flags]
-
-
-def start(script, *flags, cwd=REPO, env=ENV):
-    return subprocess.Popen(
-        command(script, *flags), cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-
-
-def run_ok(script, *flags, cwd=REPO):
-    rc, stdout, stderr = finish(start(script, *flags, cwd=cwd))
-    assert rc == 0, stderr[-3000:]
-    return stdout, stderr
 
 
 @pytest.fixture(scope="module")
@@ -108,15 +43,14 @@ def completed_runs(tmp_path_factory):
     """One tiny completed run of each script (checkpoint every 2 updates), run side by side."""
     root = tmp_path_factory.mktemp("completed")
     processes = {
-        script: start(script, *TINY[script], "--no-cuda", "--checkpoint-every", "2", "--run-dir", str(root / script))
-        for script in SCRIPTS
+        script: start(script, *TINY[script], "--checkpoint-every", "2", "--run-dir", str(root / script)) for script in SCRIPTS
     }
     for script, process in processes.items():
         rc, stdout, stderr = finish(process)
         assert rc == 0, stderr[-3000:]
         lines = stdout.strip().splitlines()
         # The run dir is named before any work starts; speed is not reported until it can be measured.
-        assert lines[0] == f"{script}: updates 1-{UPDATES}, outputs in {root / script}", (script, stdout)
+        assert lines[0] == f"{script}: updates 1-{TINY_UPDATES}, outputs in {root / script}", (script, stdout)
         assert lines[1].startswith("task 0 (of 0-1) ") and lines[1].endswith(" sps -"), (script, stdout)
         assert lines[-1].startswith("done: cumulative_reward"), (script, stdout)
     return {script: root / script for script in SCRIPTS}
@@ -225,7 +159,7 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
     shutil.copytree(own, dirs["no metrics"])
     (dirs["no metrics"] / "metrics.jsonl").unlink()
     fresh = tmp_path / "fresh"
-    tiny = TINY[script] + ["--no-cuda"]
+    tiny = TINY[script]
     cases = {
         "non-finite learning rate": (tiny + ["--learning-rate", "inf", "--run-dir", str(fresh)], "finite"),
         "negative seed": (tiny + ["--seed", "-1", "--run-dir", str(fresh)], "--seed must be in [0, 2**32)"),
@@ -308,21 +242,17 @@ def test_resume_keeps_the_runs_flags_and_allows_the_safe_ones(script, completed_
     # The run's own values may be restated; --checkpoint-every and --cuda may change. It is complete:
     # one line says so, nothing is recomputed or rewritten (it used to print "updates 7-6" and rewrite
     # its summary).
-    stdout, stderr = run_ok(script, "--resume", str(run_dir), "--num-tasks", "2", "--checkpoint-every", "1", "--no-cuda")
-    assert stdout == f"{run_dir} holds a completed run ({UPDATES} updates): nothing to resume\n" and stderr == ""
+    result = run(script, "--resume", str(run_dir), "--num-tasks", "2", "--checkpoint-every", "1", "--no-cuda")
+    stdout, stderr = result.stdout, result.stderr
+    assert stdout == f"{run_dir} holds a completed run ({TINY_UPDATES} updates): nothing to resume\n" and stderr == ""
     assert {path.name: path.read_bytes() for path in run_dir.iterdir()} == files
 
 
 def test_a_run_killed_before_its_first_checkpoint_resumes_by_starting_over(completed_runs, tmp_path):
     script = SCRIPTS[0]  # the start-over logic is the shared block's: one script shows it
     run_dir = tmp_path / "run"
-    process = subprocess.Popen(
-        command(script, *TINY[script], "--no-cuda", "--checkpoint-every", "0", "--run-dir", str(run_dir)),
-        env=ENV,
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    flags = [*TINY[script], "--checkpoint-every", "0", "--run-dir", str(run_dir)]
+    process = start(script, *flags, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     while not (run_dir / "metrics.jsonl").exists() or not (run_dir / "metrics.jsonl").read_text().count("\n"):
         assert process.poll() is None and time.time() < deadline
@@ -331,12 +261,12 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_by_starting_over(compl
     process.wait(timeout=60)
     assert not (run_dir / "checkpoint.pt").exists() and read_summary(run_dir)["completed"] is False
     # The same command refuses the dir; --resume starts the run over and says so.
-    rc, _, stderr = finish(start(script, *TINY[script], "--no-cuda", "--run-dir", str(run_dir)))
+    rc, _, stderr = finish(start(script, *TINY[script], "--run-dir", str(run_dir)))
     assert rc == 2 and "already holds a run; continue it with --resume" in stderr
-    _, stderr = run_ok(script, "--resume", str(run_dir))
+    stderr = run(script, "--resume", str(run_dir)).stderr
     assert "has no checkpoint yet: starting the run over from update 1" in stderr
     rows = read_metrics(run_dir)
-    assert [r["update"] for r in rows] == list(range(1, UPDATES + 1))
+    assert [r["update"] for r in rows] == list(range(1, TINY_UPDATES + 1))
     # Same seed, same flags, from the start: the uninterrupted run's numbers (its checkpoint interval aside).
     assert untimed(rows) == untimed(read_metrics(completed_runs[script]))
     assert read_summary(run_dir)["completed"] is True
@@ -346,7 +276,7 @@ def test_default_run_dirs_never_collide(tmp_path):
     # Two identical commands started in the same second: each gets a dir of its own (runs/<run name>-<suffix>).
     # The default run dir is made in the shared block: one script shows it.
     script = "ppo_control_lifelong.py"
-    flags = TINY[script] + ["--no-cuda", "--exp-name", "collide"]
+    flags = TINY[script] + ["--exp-name", "collide"]
     processes = [start(script, *flags, cwd=tmp_path) for _ in range(2)]
     for process in processes:
         rc, stdout, stderr = finish(process)
@@ -354,7 +284,7 @@ def test_default_run_dirs_never_collide(tmp_path):
     made = sorted(os.listdir(tmp_path / "runs"))
     assert len(made) == 2 and all(re.fullmatch(r"CartPole-v1__collide__trac__1__\d+-\w+", d) for d in made), made
     for name in made:
-        assert len(read_metrics(tmp_path / "runs" / name)) == UPDATES
+        assert len(read_metrics(tmp_path / "runs" / name)) == TINY_UPDATES
 
 
 def test_summaries_share_their_keys(completed_runs):
@@ -400,7 +330,7 @@ def test_track_without_a_wandb_login_stops_with_wandbs_error_and_leaves_no_run(t
     script = "ppo_procgen_lifelong.py"  # the W&B start is in the shared block: one script shows it
     env = {k: v for k, v in ENV.items() if not k.startswith("WANDB_")}
     env.update(WANDB_MODE="online", WANDB_API_KEY="", HOME=str(tmp_path), WANDB_CONFIG_DIR=str(tmp_path))
-    flags = [*TINY[script], "--no-cuda", "--track", "--run-dir", str(tmp_path / "run")]
+    flags = [*TINY[script], "--track", "--run-dir", str(tmp_path / "run")]
     rc, _, stderr = finish(start(script, *flags, env=env))
     # W&B's own error, as the ecosystem has it (the README says so), before any env starts.
     assert rc == 1 and "wandb login" in stderr.strip().splitlines()[-1], stderr[-2000:]
@@ -413,7 +343,7 @@ def test_track_without_a_wandb_login_stops_with_wandbs_error_and_leaves_no_run(t
 def test_a_run_dir_in_use_refuses_a_second_process_until_the_first_is_killed(tmp_path):
     script = SCRIPTS[0]  # the lock is the shared block's: one script shows it
     run_dir = tmp_path / "run"
-    flags = TINY[script] + ["--no-cuda", "--updates-per-task", "150", "--checkpoint-every", "5"]
+    flags = TINY[script] + ["--updates-per-task", "150", "--checkpoint-every", "5"]
     first = start(script, *flags, "--run-dir", str(run_dir))
     deadline = time.time() + 240
     while not (run_dir / "checkpoint.pt").exists():
@@ -431,8 +361,7 @@ def test_a_run_dir_in_use_refuses_a_second_process_until_the_first_is_killed(tmp
     assert first.poll() is None, "the first run should still be going"
     first.kill()  # kill -9 ends the process, and with it its lock
     first.wait(timeout=60)
-    _, stderr = run_ok(script, "--resume", str(run_dir))
-    assert "resuming" in stderr
+    assert "resuming" in run(script, "--resume", str(run_dir)).stderr
     assert [row["update"] for row in read_metrics(run_dir)] == list(range(1, 301))
     assert read_summary(run_dir)["completed"] is True
 
@@ -441,9 +370,9 @@ def test_a_second_ctrl_c_stops_at_once_in_one_line(tmp_path):
     script = SCRIPTS[0]  # the signal handling is the shared block's: one script shows it
     run_dir, log = tmp_path / "run", tmp_path / "stderr.log"
     # Updates of about a second (a minibatch of one row, 30 epochs), so that the second Ctrl-C comes mid-update.
-    flags = TINY[script] + ["--no-cuda", "--minibatch-size", "1", "--update-epochs", "30", "--run-dir", str(run_dir)]
+    flags = TINY[script] + ["--minibatch-size", "1", "--update-epochs", "30", "--run-dir", str(run_dir)]
     with open(log, "w") as stderr:
-        process = subprocess.Popen(command(script, *flags), cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=stderr)
+        process = start(script, *flags, stdout=subprocess.DEVNULL, stderr=stderr)
         deadline = time.time() + 240
         while not (run_dir / "metrics.jsonl").exists() or not (run_dir / "metrics.jsonl").read_text().count("\n"):
             assert process.poll() is None and time.time() < deadline
@@ -511,7 +440,7 @@ def test_a_diverged_policy_stops_in_one_line_and_resumes_from_the_last_good_chec
     assert rc == 1 and len(lines) == 1, stderr[-2000:]  # no traceback, no CUDA assert
     saved = f"the checkpoint of update {last_good}" if last_good else "no checkpoint yet"
     assert lines[0] == (
-        f"error: {error} (the updates diverged), in update {last_good + 1}/{UPDATES}; {run_dir} "
+        f"error: {error} (the updates diverged), in update {last_good + 1}/{TINY_UPDATES}; {run_dir} "
         f"holds its metrics and {saved}: continue with --resume {run_dir}"
     )
     rows, summary = read_metrics(run_dir), read_summary(run_dir)
@@ -532,7 +461,7 @@ def test_a_completed_run_is_never_started_over_nor_touched_by_resume(completed_r
     # Without a checkpoint (--checkpoint-every 0, or a copy collect.py made): it used to start over.
     script = SCRIPTS[0]  # the shared block's logic: one script shows it
     run_dir, copy = tmp_path / "run", tmp_path / "collected"
-    run_ok(script, *TINY[script], "--no-cuda", "--checkpoint-every", "0", "--run-dir", str(run_dir))
+    run(script, *TINY[script], "--checkpoint-every", "0", "--run-dir", str(run_dir))
     assert not (run_dir / "checkpoint.pt").exists() and read_summary(run_dir)["completed"] is True
     tool = [sys.executable, os.path.join(REPO, "experiments", "collect.py"), str(tmp_path), str(copy)]
     subprocess.run(tool, check=True, capture_output=True, cwd=REPO)
@@ -542,8 +471,9 @@ def test_a_completed_run_is_never_started_over_nor_touched_by_resume(completed_r
     for path in (run_dir, copy, other):
         files = {p.name: p.read_bytes() for p in path.iterdir()}
         for flags in (["--resume", str(path)], ["--resume", str(path), "--run-dir", str(path)]):  # its own dir
-            stdout, stderr = run_ok(script, *flags)
-            assert stdout == f"{path} holds a completed run ({UPDATES} updates): nothing to resume\n", stdout
+            result = run(script, *flags)
+            stdout, stderr = result.stdout, result.stderr
+            assert stdout == f"{path} holds a completed run ({TINY_UPDATES} updates): nothing to resume\n", stdout
             assert stderr == "" and {p.name: p.read_bytes() for p in path.iterdir()} == files
     # Another run's dir beside --resume: refused, and neither dir is touched.
     files = {p.name: p.read_bytes() for p in other.iterdir()}
@@ -583,16 +513,8 @@ def test_a_write_that_fails_stops_in_one_line_with_consistent_files_and_resumes(
         "checkpoint too large": (["--checkpoint-every", "3"], 100_000),
         "metrics row cut short": (["--checkpoint-every", "0"], 4_000),
     }[case]
-    flags = ["--num-tasks", "2", "--updates-per-task", "30", "--max-episode-steps", "20", "--no-cuda", *flags]
-    process = subprocess.Popen(
-        command(script, *flags, "--run-dir", str(run_dir)),
-        cwd=REPO,
-        env=ENV,
-        text=True,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        preexec_fn=file_size_limit(limit),
-    )
+    flags = [*TINY[script], "--updates-per-task", "30", "--max-episode-steps", "20", *flags, "--run-dir", str(run_dir)]
+    process = start(script, *flags, preexec_fn=file_size_limit(limit))
     rc, _, stderr = finish(process)
     rows, summary = strict_rows(run_dir), read_summary(run_dir)
     updates = 3 if case == "checkpoint too large" else len(rows)
@@ -605,26 +527,15 @@ def test_a_write_that_fails_stops_in_one_line_with_consistent_files_and_resumes(
     assert [row["update"] for row in rows] == list(range(1, updates + 1))
     assert sorted(p.name for p in run_dir.iterdir()) == ["metrics.jsonl", "summary.json"]  # no .tmp left
     # With room again, --resume finishes it (from the start: there was no checkpoint).
-    run_ok(script, "--resume", str(run_dir))
+    run(script, "--resume", str(run_dir))
     assert len(strict_rows(run_dir)) == 60 and read_summary(run_dir)["completed"] is True
 
 
 def test_metrics_rows_are_strict_json(tmp_path):
     # Rewards scaled to 1e308 overflow the value targets: the losses are not finite (TRAC skips those steps).
     script, run_dir = SCRIPTS[0], tmp_path / "run"
-    run_ok(
-        script,
-        "--num-tasks",
-        "1",
-        "--updates-per-task",
-        "3",
-        "--max-episode-steps",
-        "20",
-        "--no-cuda",
-        "--reward-scale",
-        "1e308",
-        "--run-dir",
-        str(run_dir),
+    run(
+        script, *TINY[script], "--num-tasks", "1", "--max-episode-steps", "20", "--reward-scale", "1e308", "--run-dir", run_dir
     )
     rows = strict_rows(run_dir)  # no NaN or Infinity token
     assert len(rows) == 3 and all(row["value_loss"] is None and row["nonfinite_steps"] > 0 for row in rows)
@@ -634,7 +545,7 @@ def test_metrics_rows_are_strict_json(tmp_path):
 
 def test_ctrl_c_while_importing_is_one_line_and_exit_code_130(tmp_path):
     script = SCRIPTS[0]
-    process = start(script, *TINY[script], "--no-cuda", "--run-dir", str(tmp_path / "run"))
+    process = start(script, *TINY[script], "--run-dir", str(tmp_path / "run"))
     deadline = time.time() + 120
     while "libtorch" not in open(f"/proc/{process.pid}/maps").read():  # inside `import torch`
         assert process.poll() is None and time.time() < deadline

@@ -13,6 +13,7 @@ import math
 import os
 import re
 import shlex
+import shutil
 import signal
 import struct
 import subprocess
@@ -24,7 +25,7 @@ import pytest
 import yaml
 from scipy import special, stats
 
-from run_files import REPO, read_metrics, read_summary
+from run_files import REPO, TINY, read_metrics, read_summary
 
 EXPERIMENTS = os.path.join(REPO, "experiments")
 sys.path.insert(0, EXPERIMENTS)
@@ -32,9 +33,11 @@ import aggregate  # noqa: E402
 import plot  # noqa: E402
 import sweep  # noqa: E402
 
-TINY = ["--num-tasks", "2", "--updates-per-task", "50", "--max-episode-steps", "20", "--no-cuda"]
-TINY_UPDATES = 100
 CONTROL = "ppo_control_lifelong.py"
+# The control script's tiny run less its --env-id (a sweep sets it), 50 updates a task: a sweep can stop mid-run.
+ENV_AT = TINY[CONTROL].index("--env-id")
+SWEEP_FLAGS = TINY[CONTROL][:ENV_AT] + TINY[CONTROL][ENV_AT + 2 :] + ["--updates-per-task", "50", "--max-episode-steps", "20"]
+SWEEP_UPDATES = 100
 
 
 def tool(name, *args, expect_rc=0, timeout=300):
@@ -757,7 +760,7 @@ def sweep_args(out, seeds, *more):
         out,
         *more,
         "--",
-        *TINY,
+        *SWEEP_FLAGS,
     ]
 
 
@@ -789,7 +792,7 @@ def test_sweep_skips_completed_resumes_interrupted_starts_over_stale(tmp_path):
     assert second.returncode == 130, second_out
     assert "stopped  CartPole-v1/adam/seed2 (interrupted after update" in second_out
     interrupted = read_summary(run_dir[2])
-    assert interrupted["completed"] is False and 1 <= interrupted["updates"] < TINY_UPDATES
+    assert interrupted["completed"] is False and 1 <= interrupted["updates"] < SWEEP_UPDATES
     assert os.path.isfile(os.path.join(run_dir[2], "checkpoint.pt"))
     rows_before_resume = read_metrics(run_dir[2])
     assert read_summary(run_dir[1])["completed"] is True
@@ -815,8 +818,8 @@ def test_sweep_skips_completed_resumes_interrupted_starts_over_stale(tmp_path):
     assert shlex.split(headers[1].split(" resume: ")[1])[2:] == ["--resume", run_dir[2], "--no-cuda"]
     for seed in (2, 3):
         rows, summary = read_metrics(run_dir[seed]), read_summary(run_dir[seed])
-        assert [row["update"] for row in rows] == list(range(1, TINY_UPDATES + 1))
-        assert summary["completed"] is True and summary["updates"] == TINY_UPDATES
+        assert [row["update"] for row in rows] == list(range(1, SWEEP_UPDATES + 1))
+        assert summary["completed"] is True and summary["updates"] == SWEEP_UPDATES
         assert summary["cumulative_reward"] == pytest.approx(aggregate.cumulative_reward(rows))
     assert read_metrics(run_dir[2])[: len(rows_before_resume)] == rows_before_resume
     assert max(row["episode_return"] or 0 for row in read_metrics(run_dir[3])) <= 20  # the stale line is gone
@@ -1209,3 +1212,21 @@ def test_seeds_flag_keeps_only_those_seeds(hand_made_runs):
     assert markdown_rows(out, "### Cumulative reward")[1]["CartPole-v1"][:2] == ["36 (1)", "100 (1)"]  # adam, trac seed 3
     refused = tool("aggregate.py", hand_made_runs, "--seeds", "x", expect_rc=1)
     assert "--seeds 'x': write seeds like 1-5 or 1,3,8" in refused.stderr
+
+
+def test_reference_runs_compare_sees_a_changed_number_and_ignores_timing(tmp_path):
+    import reference_runs
+
+    rows = [{"update": 1, "episode_return": 10.0, "sps": 100}, {"update": 2, "episode_return": 12.5, "sps": 90}]
+    for root, rows_of_root in (("before", rows), ("same", [{**r, "sps": 7} for r in rows])):
+        for name in reference_runs.RUNS:
+            (tmp_path / root / name).mkdir(parents=True)
+            (tmp_path / root / name / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows_of_root))
+    shutil.copytree(tmp_path / "same", tmp_path / "moved")
+    changed = tmp_path / "moved" / "control-trac" / "metrics.jsonl"
+    changed.write_text(changed.read_text().replace("12.5", "12.500001"))
+    assert reference_runs.compare(str(tmp_path / "before"), str(tmp_path / "same"))  # sps differs only
+    assert not reference_runs.compare(str(tmp_path / "before"), str(tmp_path / "moved"))
+    result = tool("reference_runs.py", "--compare", tmp_path / "before", tmp_path / "moved", expect_rc=1)
+    assert "control-trac: DIFFERENT (2 vs 2 rows; first difference: row, field (1, 'episode_return'))" in result.stdout
+    assert result.stdout.count("SAME") == len(reference_runs.RUNS) - 1

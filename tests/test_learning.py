@@ -13,39 +13,22 @@ import sys
 
 import pytest
 
-from run_files import ENV, REPO
+from run_files import ENV, REPO, run
 
 # Episode mode: every update plays one episode in each of 2 envs, cut at 100 steps. Measured over
 # 30 updates (deterministic for a seed on CPU), the best 5-update mean return is 78.6 to 100 over
 # seeds 1-8 (100 at seed 1); when nothing is learned (--learning-rate 1e-9; 23.5 per episode on
 # average) it is 28 to 40 at seeds 1-3, and about 10 with the policy loss's sign flipped.
 CARTPOLE_UPDATES = 30
-CARTPOLE = [
-    "--env-id",
-    "CartPole-v1",
-    "--optimizer",
-    "adam",
-    "--num-tasks",
-    "1",
-    "--updates-per-task",
-    str(CARTPOLE_UPDATES),
-    "--max-episode-steps",
-    "100",
-    "--checkpoint-every",
-    "0",
-    "--no-cuda",
-    "--seed",
-    "1",
-]
+CARTPOLE = "--env-id CartPole-v1 --optimizer adam --num-tasks 1 --max-episode-steps 100 --checkpoint-every 0".split()
+CARTPOLE += ["--updates-per-task", str(CARTPOLE_UPDATES), "--seed", "1", "--no-cuda"]
 WINDOW = 5  # updates, i.e. 10 episodes
 LEARNED_RETURN = 60.0
 
 
 def test_cartpole_return_rises_well_above_a_random_policy(tmp_path):
     run_dir = tmp_path / "cartpole"
-    command = [sys.executable, str(REPO / "ppo_control_lifelong.py"), *CARTPOLE, "--run-dir", str(run_dir)]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV, cwd=tmp_path)
-    assert result.returncode == 0, result.stderr[-3000:]
+    run("ppo_control_lifelong.py", *CARTPOLE, "--run-dir", run_dir, cwd=tmp_path)
     with open(run_dir / "metrics.jsonl") as f:
         returns = [json.loads(line)["episode_return"] for line in f]
     assert len(returns) == CARTPOLE_UPDATES and None not in returns  # every update ends its episodes

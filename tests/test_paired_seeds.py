@@ -7,17 +7,13 @@ a subprocess (3 tasks of 1 update, episodes cut at 20 steps) for --optimizer ada
 one seed, plus adam at another seed so that "the same" is not vacuous, and compare what the runs wrote.
 """
 
-import os
-import subprocess
-import sys
-
 import pytest
 import torch
 
-from run_files import ENV, REPO, finish, read_metrics
+from run_files import TINY, finish, read_metrics, start
 
-SCRIPT = os.path.join(REPO, "ppo_control_lifelong.py")
-TINY = ["--num-tasks", "3", "--updates-per-task", "1", "--max-episode-steps", "20", "--checkpoint-every", "1", "--no-cuda"]
+SCRIPT = "ppo_control_lifelong.py"
+FLAGS = [*TINY[SCRIPT], *"--num-tasks 3 --updates-per-task 1 --max-episode-steps 20 --checkpoint-every 1".split()]
 SEED, OTHER_SEED = 3, 4
 RUNS = {"adam": SEED, "trac": SEED, "mechanic": SEED, "adam-other-seed": OTHER_SEED}
 
@@ -27,23 +23,7 @@ def runs(tmp_path_factory):
     """{name: (metrics rows, checkpoint)} of the four tiny runs, made at once."""
     root = tmp_path_factory.mktemp("paired")
     processes = {
-        name: subprocess.Popen(
-            [
-                sys.executable,
-                SCRIPT,
-                "--optimizer",
-                name.split("-")[0],
-                "--seed",
-                str(seed),
-                "--run-dir",
-                str(root / name),
-                *TINY,
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=ENV,
-        )
+        name: start(SCRIPT, *FLAGS, "--optimizer", name.split("-")[0], "--seed", seed, "--run-dir", root / name)
         for name, seed in RUNS.items()
     }
     out = {}

@@ -13,40 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from run_files import ENV, REPO, cumulative_reward, read_metrics, read_summary, task_mean_returns, untimed  # noqa: E402
+from run_files import ENV, REPO, TINY, cumulative_reward, read_metrics, read_summary, run, start, task_mean_returns, untimed
 
-SCRIPT = os.path.join(REPO, "ppo_atari_lifelong.py")
-# Two 6-action games that score within a few steps of random play (in multiples of 10 points);
-# 128-frame (32-step) episodes, so that episodes end inside every 32-step rollout.
-TINY = [
-    "--games",
-    "UpNDown,Galaxian",
-    "--num-tasks",
-    "2",
-    "--num-envs",
-    "2",
-    "--num-steps",
-    "32",
-    "--num-minibatches",
-    "2",
-    "--update-epochs",
-    "1",
-    "--steps-per-task",
-    "128",
-    "--max-episode-frames",
-    "128",
-    "--preprocessing",
-    "deepmind",  # 84x84 frames: fast on a CPU (the default is tested on its own below)
-    "--no-cuda",
-]
-BATCH = 64
-UPDATES = 4  # 2 tasks x 128 // 64
-# One torch thread: on a loaded 2-core machine OpenMP's spinning threads can make each small
-# convolution wait a whole scheduler slice, turning seconds into minutes.
-
-
-def run_script(*flags, timeout=300):
-    return subprocess.run([sys.executable, SCRIPT, *flags], capture_output=True, text=True, timeout=timeout, env=ENV, cwd=REPO)
+SCRIPT = "ppo_atari_lifelong.py"
+BATCH = 64  # TINY[SCRIPT]: 2 envs x 32 steps
+UPDATES = 6  # 2 tasks x 192 // 64
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +26,7 @@ def tiny_runs(tmp_path_factory):
     runs = {}
     for optimizer in ("adam", "trac"):
         run_dir = str(tmp_path_factory.mktemp(f"tiny_{optimizer}"))
-        result = run_script(*TINY, "--optimizer", optimizer, "--run-dir", run_dir)
-        assert result.returncode == 0, result.stderr
+        run(SCRIPT, *TINY[SCRIPT], "--optimizer", optimizer, "--run-dir", run_dir)
         runs[optimizer] = run_dir
     return runs
 
@@ -68,8 +38,8 @@ def test_tasks_switch_games_and_summary_matches_metrics(tiny_runs, optimizer):
 
     assert [r["update"] for r in rows] == list(range(1, UPDATES + 1))
     assert [r["global_step"] for r in rows] == [BATCH * u for u in range(1, UPDATES + 1)]
-    assert [r["task"] for r in rows] == [0, 0, 1, 1]
-    assert [r["game"] for r in rows] == ["UpNDown", "UpNDown", "Galaxian", "Galaxian"]
+    assert [r["task"] for r in rows] == [0, 0, 0, 1, 1, 1]
+    assert [r["game"] for r in rows] == ["UpNDown"] * 3 + ["Galaxian"] * 3
     for row in rows:
         for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "learning_rate"):
             assert math.isfinite(row[key]), (key, row)
@@ -94,7 +64,7 @@ def test_tasks_switch_games_and_summary_matches_metrics(tiny_runs, optimizer):
     assert all(abs(x / 10 - round(x / 10)) < 1e-6 for x in learned_sums) and max(learned_sums) >= 10
     assert summary["args"]["gamma"] == 0.999 and summary["args"]["reward_processing"] == "raw"
     assert summary["optimizer"] == optimizer
-    assert summary["num_tasks"] == 2 and summary["steps_per_task"] == 128
+    assert summary["num_tasks"] == 2 and summary["steps_per_task"] == 192
     assert summary["updates"] == UPDATES
     assert summary["total_timesteps"] == rows[-1]["global_step"]
     assert summary["completed"] is True
@@ -107,13 +77,11 @@ def test_tasks_switch_games_and_summary_matches_metrics(tiny_runs, optimizer):
 
 
 def test_same_seed_gives_same_metrics(tiny_runs, tmp_path):
-    result = run_script(*TINY, "--optimizer", "adam", "--run-dir", str(tmp_path / "again"))
-    assert result.returncode == 0, result.stderr
+    run(SCRIPT, *TINY[SCRIPT], "--optimizer", "adam", "--run-dir", str(tmp_path / "again"))
     first, second = untimed(read_metrics(tiny_runs["adam"])), untimed(read_metrics(str(tmp_path / "again")))
     assert first == second
     # Not vacuous: the other seed differs.
-    result = run_script(*TINY, "--optimizer", "adam", "--seed", "2", "--run-dir", str(tmp_path / "seed2"))
-    assert result.returncode == 0, result.stderr
+    run(SCRIPT, *TINY[SCRIPT], "--optimizer", "adam", "--seed", "2", "--run-dir", str(tmp_path / "seed2"))
     assert untimed(read_metrics(str(tmp_path / "seed2"))) != first
 
 
@@ -129,11 +97,10 @@ def test_same_seed_gives_same_metrics(tiny_runs, tmp_path):
 )
 def test_bad_input_fails_fast_with_one_line(tmp_path, flags, must_mention):
     run_dir = tmp_path / "run"
-    base = [f for f in TINY]
+    base = [f for f in TINY[SCRIPT]]
     for flag, value in zip(flags[::2], flags[1::2]):
         base[base.index(flag) + 1] = value
-    result = run_script(*base, "--run-dir", str(run_dir), timeout=60)
-    assert result.returncode == 2
+    result = run(SCRIPT, *base, "--run-dir", str(run_dir), timeout=60, expect_rc=2)
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
     for text in must_mention:
@@ -142,8 +109,7 @@ def test_bad_input_fails_fast_with_one_line(tmp_path, flags, must_mention):
 
 
 def test_resume_without_checkpoint_fails_fast(tmp_path):
-    result = run_script("--resume", str(tmp_path), timeout=60)
-    assert result.returncode == 2
+    result = run(SCRIPT, "--resume", str(tmp_path), timeout=60, expect_rc=2)
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "no checkpoint.pt" in lines[0], result.stderr
 
@@ -152,14 +118,22 @@ def test_resume_without_checkpoint_fails_fast(tmp_path):
 # that the game schedule comes through an interruption.
 def test_sigint_then_resume_completes_without_gaps(tmp_path):
     stop_signal, run_dir = signal.SIGINT, str(tmp_path / "run")
-    flags = [*TINY, "--optimizer", "trac", "--checkpoint-every", "0", "--reward-processing", "normalize", "--run-dir", run_dir]
+    flags = [
+        *TINY[SCRIPT],
+        "--optimizer",
+        "trac",
+        "--checkpoint-every",
+        "0",
+        "--reward-processing",
+        "normalize",
+        "--run-dir",
+        run_dir,
+    ]
     # 3 tasks of 3 updates: the third task cycles back to the first game.
     flags[flags.index("--steps-per-task") + 1] = "192"
     flags[flags.index("--num-tasks") + 1] = "3"
     total_updates = 9
-    process = subprocess.Popen(
-        [sys.executable, SCRIPT, *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=REPO
-    )
+    process = start(SCRIPT, *flags)
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
     deadline = time.time() + 240
     while time.time() < deadline and process.poll() is None:
@@ -180,8 +154,7 @@ def test_sigint_then_resume_completes_without_gaps(tmp_path):
     assert os.path.exists(os.path.join(run_dir, "checkpoint.pt"))
 
     # --checkpoint-every may change on resume: a checkpoint after every update, the last one's read below.
-    result = run_script("--resume", run_dir, "--no-cuda", "--checkpoint-every", "1")
-    assert result.returncode == 0, result.stderr
+    run(SCRIPT, "--resume", run_dir, "--no-cuda", "--checkpoint-every", "1")
     rows = read_metrics(run_dir)
     summary = read_summary(run_dir)
     assert [r["update"] for r in rows] == list(range(1, total_updates + 1))
@@ -280,11 +253,10 @@ def test_the_official_pipeline_by_default(tmp_path):
     assert script.OBS_SHAPES[dm.preprocessing] == (4, 84, 84)
     assert script.Agent(script.OBS_SHAPES[dm.preprocessing], 6).network[5].in_features == 32 * 11 * 11
     # A tiny run of the default pipeline, with the sign of the rewards for learning.
-    flags = [f for f in TINY if f not in ("--preprocessing", "deepmind")]
+    flags = [f for f in TINY[SCRIPT] if f not in ("--preprocessing", "deepmind")]
     flags[flags.index("--num-steps") + 1] = "16"
     flags[flags.index("--steps-per-task") + 1] = "32"
-    result = run_script(*flags, "--reward-processing", "sign", "--run-dir", str(tmp_path / "run"))
-    assert result.returncode == 0, result.stderr
+    run(SCRIPT, *flags, "--reward-processing", "sign", "--run-dir", str(tmp_path / "run"))
     rows = read_metrics(str(tmp_path / "run"))
     assert len(rows) == 2 and all(abs(r["learned_reward_mean"]) <= 1 for r in rows)
     assert all(math.isfinite(r["value_loss"]) and r["entropy"] > 0 for r in rows)
@@ -293,11 +265,9 @@ def test_the_official_pipeline_by_default(tmp_path):
 def test_warm_start_wraps_a_fresh_adam_unless_told_to_keep_it(tmp_path):
     # 1 warm-start update, then TRAC: around a fresh Adam (torch's eps) by default, around the
     # warm-started Adam (eps 1e-5, its step count running on) with --no-warmstart-fresh-adam.
-    flags = [*TINY, "--optimizer", "trac", "--warmstart-steps", str(BATCH)]
-    fresh = subprocess.Popen([sys.executable, SCRIPT, *flags, "--run-dir", str(tmp_path / "fresh")], env=ENV, cwd=REPO)
-    kept = subprocess.Popen(
-        [sys.executable, SCRIPT, *flags, "--no-warmstart-fresh-adam", "--run-dir", str(tmp_path / "kept")], env=ENV, cwd=REPO
-    )
+    flags = [*TINY[SCRIPT], "--optimizer", "trac", "--warmstart-steps", str(BATCH)]
+    fresh = start(SCRIPT, *flags, "--run-dir", tmp_path / "fresh", stdout=None, stderr=None)
+    kept = start(SCRIPT, *flags, "--no-warmstart-fresh-adam", "--run-dir", tmp_path / "kept", stdout=None, stderr=None)
     assert fresh.wait(timeout=300) == 0 and kept.wait(timeout=300) == 0
     steps_per_update = 1 * 2  # 1 epoch x 2 minibatches
     for name, steps, eps in (("fresh", (UPDATES - 1) * steps_per_update, 1e-8), ("kept", UPDATES * steps_per_update, 1e-5)):
@@ -321,8 +291,7 @@ def test_raw_pixels_reach_the_network(tiny_runs, tmp_path):
         agent.get_action_and_value(torch.as_tensor(obs))
         assert seen == [pytest.approx(first_conv_input_max)]
     # The same through the script: at the same seed, the first update's policy is no longer uniform.
-    result = run_script(*TINY, "--optimizer", "adam", "--raw-pixels", "--run-dir", str(tmp_path / "raw"))
-    assert result.returncode == 0, result.stderr
+    run(SCRIPT, *TINY[SCRIPT], "--optimizer", "adam", "--raw-pixels", "--run-dir", str(tmp_path / "raw"))
     unit, raw = read_metrics(tiny_runs["adam"])[0], read_metrics(str(tmp_path / "raw"))[0]
     assert unit["entropy"] > math.log(6) - 0.01 > raw["entropy"], (unit["entropy"], raw["entropy"])
     assert raw["value_loss"] > 100 * unit["value_loss"]
@@ -373,12 +342,12 @@ def spliced_returns(events, num_steps, zero_at_reset=False):
 def test_reset_every_rollout_restarts_the_games_and_splices_the_returns(tmp_path):
     # Random play first scores after about 25 steps. 144-frame (36-step) episodes in 64-step rollouts:
     # each rollout ends an episode and cuts the next one after 28 steps, which may have scored.
-    flags = [*TINY, "--optimizer", "adam", "--reset-every-rollout", "--run-dir", str(tmp_path / "run")]
+    flags = [*TINY[SCRIPT], "--optimizer", "adam", "--reset-every-rollout", "--run-dir", str(tmp_path / "run")]
     for flag, value in (("--max-episode-frames", "144"), ("--num-steps", "64"), ("--steps-per-task", "256")):
         flags[flags.index(flag) + 1] = value
     events_path = str(tmp_path / "events.json")
     result = subprocess.run(
-        [sys.executable, "-c", RECORDING_RUN, SCRIPT, *flags],
+        [sys.executable, "-c", RECORDING_RUN, str(REPO / SCRIPT), *flags],
         capture_output=True,
         text=True,
         timeout=300,
@@ -390,8 +359,9 @@ def test_reset_every_rollout_restarts_the_games_and_splices_the_returns(tmp_path
         events = json.load(f)
     rows = read_metrics(str(tmp_path / "run"))
     # Every rollout starts with a reset of the games (the first of each game's rollouts, by building its envs).
-    assert len(events) == UPDATES * (1 + 64)
-    assert [i for i, event in enumerate(events) if event == "reset"] == [65 * update for update in range(UPDATES)]
+    updates = 4  # 2 tasks x 256 // 128
+    assert len(events) == updates * (1 + 64)
+    assert [i for i, event in enumerate(events) if event == "reset"] == [65 * update for update in range(updates)]
     expected = spliced_returns(events, 64)
     assert [r["episodes"] for r in rows] == [len(returns) for returns in expected]
     assert all(r["episodes"] > 0 for r in rows)

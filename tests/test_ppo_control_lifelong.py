@@ -15,29 +15,29 @@ import numpy as np
 import pytest
 import torch
 
-from run_files import ENV, REPO, cumulative_reward, read_metrics, read_summary, task_mean_returns, untimed, wandb_run_ids
+from run_files import (
+    REPO,
+    TINY,
+    cumulative_reward,
+    read_metrics,
+    read_summary,
+    run,
+    start,
+    task_mean_returns,
+    untimed,
+    wandb_run_ids,
+)
 
-SCRIPT = os.path.join(REPO, "ppo_control_lifelong.py")
+SCRIPT = "ppo_control_lifelong.py"
 sys.path.insert(0, str(REPO))
 import ppo_control_lifelong as script  # noqa: E402  (its run lives under __main__, importing is free)
 
-TINY = ["--max-episode-steps", "50", "--no-cuda"]
 # The reference run that determinism and both resume paths compare against.
-REFERENCE = ["--env-id", "CartPole-v1", "--optimizer", "trac", "--num-tasks", "3", "--updates-per-task", "6"] + TINY
+REFERENCE = [*TINY[SCRIPT], "--optimizer", "trac", "--num-tasks", "3", "--updates-per-task", "6"]
 REFERENCE_UPDATES = 18
 
 
-def command(run_dir, flags):
-    return [sys.executable, SCRIPT, "--run-dir", str(run_dir)] + list(flags)
-
-
 # --track without network or login: W&B writes its runs under <run dir>/wandb/offline-run-<time>-<id>.
-
-
-def run(run_dir, flags, expect_rc=0):
-    result = subprocess.run(command(run_dir, flags), capture_output=True, text=True, timeout=600, cwd=REPO, env=ENV)
-    assert result.returncode == expect_rc, result.stderr[-3000:]
-    return result
 
 
 def check_summary_matches_metrics(run_dir, num_tasks, updates_per_task, completed=True):
@@ -66,14 +66,14 @@ def task_first_rows(rows, updates_per_task):
 @pytest.fixture(scope="module")
 def reference_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("reference") / "run"
-    run(run_dir, REFERENCE)
+    run(SCRIPT, "--run-dir", run_dir, *REFERENCE)
     return run_dir
 
 
 @pytest.fixture(scope="module")
 def adam_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("adam") / "run"
-    run(run_dir, [f if f != "trac" else "adam" for f in REFERENCE])
+    run(SCRIPT, "--run-dir", run_dir, *[f if f != "trac" else "adam" for f in REFERENCE])
     return run_dir
 
 
@@ -100,7 +100,7 @@ def test_cartpole_trac_outputs_and_determinism(reference_run, tmp_path):
     assert np.allclose(offsets, expected)
 
     # Same seed, same flags: the same metrics, timing aside.
-    run(tmp_path / "again", REFERENCE)
+    run(SCRIPT, "--run-dir", tmp_path / "again", *REFERENCE)
     assert untimed(read_metrics(tmp_path / "again")) == untimed(rows)
 
 
@@ -115,25 +115,8 @@ def test_cartpole_adam_sees_the_same_tasks(reference_run, adam_run):
 
 
 def test_acrobot_adam_crelu_layer_norm_l2_init(adam_run, tmp_path):
-    run(
-        tmp_path,
-        [
-            "--env-id",
-            "Acrobot-v1",
-            "--optimizer",
-            "adam",
-            "--activation",
-            "crelu",
-            "--layer-norm",
-            "--l2-init-coef",
-            "100",
-            "--num-tasks",
-            "2",
-            "--updates-per-task",
-            "2",
-        ]
-        + TINY,
-    )
+    flags = "--env-id Acrobot-v1 --optimizer adam --activation crelu --layer-norm --l2-init-coef 100 --num-tasks 2"
+    run(SCRIPT, "--run-dir", tmp_path, *TINY[SCRIPT], *flags.split(), "--updates-per-task", "2")
     rows, summary = check_summary_matches_metrics(tmp_path, 2, 2)
     assert summary["env_id"] == "Acrobot-v1" and summary["final_scale"] is None
     assert rows[0]["obs_offset"] == [0.0] * 6 and any(x != 0 for x in rows[2]["obs_offset"])
@@ -155,27 +138,14 @@ def test_acrobot_adam_crelu_layer_norm_l2_init(adam_run, tmp_path):
 
 
 def test_acrobot_trac_weight_decay_uniform_shift(tmp_path):
+    flags = "--env-id Acrobot-v1 --optimizer trac --weight-decay 0.5 --activation relu --shift-distribution uniform"
     run(
+        SCRIPT,
+        "--run-dir",
         tmp_path,
-        [
-            "--env-id",
-            "Acrobot-v1",
-            "--optimizer",
-            "trac",
-            "--weight-decay",
-            "0.5",
-            "--activation",
-            "relu",
-            "--shift-distribution",
-            "uniform",
-            "--shift-scale",
-            "0.5",
-            "--num-tasks",
-            "3",
-            "--updates-per-task",
-            "1",
-        ]
-        + TINY,
+        *TINY[SCRIPT],
+        *flags.split(),
+        *"--shift-scale 0.5 --num-tasks 3 --updates-per-task 1".split(),
     )
     rows, _ = check_summary_matches_metrics(tmp_path, 3, 1)
     assert all(math.isfinite(row["scale"]) for row in rows)
@@ -195,21 +165,8 @@ def optimizer_steps(rows, first_update):
 
 
 def test_lunarlander_trac_reset_on_shift(reference_run, tmp_path):
-    run(
-        tmp_path,
-        [
-            "--env-id",
-            "LunarLander-v3",
-            "--optimizer",
-            "trac",
-            "--reset-on-shift",
-            "--num-tasks",
-            "2",
-            "--updates-per-task",
-            "2",
-        ]
-        + TINY,
-    )
+    flags = "--env-id LunarLander-v3 --optimizer trac --reset-on-shift --num-tasks 2 --updates-per-task 2"
+    run(SCRIPT, "--run-dir", tmp_path, *TINY[SCRIPT], *flags.split())
     rows, summary = check_summary_matches_metrics(tmp_path, 2, 2)
     assert summary["env_id"] == "LunarLander-v3" and all(math.isfinite(row["scale"]) for row in rows)
     assert len(rows[0]["obs_offset"]) == 8
@@ -226,25 +183,8 @@ def test_lunarlander_trac_reset_on_shift(reference_run, tmp_path):
 
 
 def test_lunarlander_adam_plasticity_injection_fixed_length_rollouts(tmp_path):
-    run(
-        tmp_path,
-        [
-            "--env-id",
-            "LunarLander-v3",
-            "--optimizer",
-            "adam",
-            "--plasticity-injection",
-            "--shift",
-            "none",
-            "--num-steps",
-            "32",
-            "--num-tasks",
-            "3",
-            "--updates-per-task",
-            "2",
-        ]
-        + TINY,
-    )
+    flags = "--env-id LunarLander-v3 --optimizer adam --plasticity-injection --shift none --num-steps 32 --num-tasks 3"
+    run(SCRIPT, "--run-dir", tmp_path, *TINY[SCRIPT], *flags.split(), "--updates-per-task", "2")
     rows, summary = check_summary_matches_metrics(tmp_path, 3, 2)
     assert summary["final_scale"] is None and all(row["scale"] is None for row in rows)
     assert all(row["batch_size"] == 64 for row in rows)  # 32 steps x 2 envs, whatever the episodes do
@@ -258,25 +198,8 @@ def test_lunarlander_adam_plasticity_injection_fixed_length_rollouts(tmp_path):
 
 
 def test_cartpole_trac_warmstart_gravity_shift(tmp_path):
-    result = run(
-        tmp_path,
-        [
-            "--env-id",
-            "CartPole-v1",
-            "--optimizer",
-            "trac",
-            "--warmstart-updates",
-            "3",
-            "--shift",
-            "gravity",
-            "--num-tasks",
-            "3",
-            "--updates-per-task",
-            "2",
-        ]
-        + TINY
-        + ["--cuda"],
-    )
+    flags = "--env-id CartPole-v1 --optimizer trac --warmstart-updates 3 --shift gravity --num-tasks 3 --updates-per-task 2"
+    result = run(SCRIPT, "--run-dir", tmp_path, *TINY[SCRIPT], *flags.split(), "--cuda")
     if not torch.cuda.is_available():
         assert "notice: CUDA not available, running on CPU" in result.stderr
     rows, _ = check_summary_matches_metrics(tmp_path, 3, 2)
@@ -316,19 +239,14 @@ def test_validate_args_rejects(args, message, capsys):
 def test_bad_flags_fail_fast_with_one_line(tmp_path):
     (tmp_path / "empty").mkdir()
     cases = [["--num-tasks", "0"], ["--resume", str(tmp_path / "empty")]]
-    start = time.time()
-    processes = [
-        subprocess.Popen(
-            command(tmp_path / f"bad{i}", flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO
-        )
-        for i, flags in enumerate(cases)
-    ]
+    started = time.time()
+    processes = [start(SCRIPT, "--run-dir", tmp_path / f"bad{i}", *flags) for i, flags in enumerate(cases)]
     for i, (flags, process) in enumerate(zip(cases, processes)):
         _, stderr = process.communicate(timeout=300)
         assert process.returncode != 0, flags
         assert len(stderr.strip().splitlines()) == 1 and stderr.startswith("error: "), (flags, stderr)
         assert not os.path.exists(tmp_path / f"bad{i}"), "failed after creating the run dir"
-    assert time.time() - start < 120  # no env, no network: only the imports (slow on a busy machine)
+    assert time.time() - started < 120  # no env, no network: only the imports (slow on a busy machine)
 
 
 def wait_for_lines(path, count, process, timeout=300):
@@ -348,9 +266,7 @@ def wait_for_lines(path, count, process, timeout=300):
 )
 def test_ctrl_c_or_sigterm_then_resume_matches_uninterrupted(stop_signal, track, reference_run, tmp_path):
     flags = REFERENCE + ["--checkpoint-every", "0"] + (["--track"] if track else [])
-    process = subprocess.Popen(
-        command(tmp_path, flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV
-    )
+    process = start(SCRIPT, "--run-dir", tmp_path, *flags)
     wait_for_lines(tmp_path / "metrics.jsonl", 1, process)
     process.send_signal(stop_signal)
     process.communicate(timeout=300)
@@ -360,7 +276,7 @@ def test_ctrl_c_or_sigterm_then_resume_matches_uninterrupted(stop_signal, track,
     assert len(read_metrics(tmp_path)) == summary["updates"]
     assert load_checkpoint(tmp_path)["update"] == summary["updates"]  # saved although periodic checkpoints are off
 
-    run(tmp_path, ["--resume", str(tmp_path)])
+    run(SCRIPT, "--run-dir", tmp_path, "--resume", str(tmp_path))
     rows, _ = check_summary_matches_metrics(tmp_path, 3, 6)
     assert len(rows) == REFERENCE_UPDATES
     assert untimed(rows) == untimed(read_metrics(reference_run))
@@ -370,12 +286,8 @@ def test_ctrl_c_or_sigterm_then_resume_matches_uninterrupted(stop_signal, track,
 
 
 def test_hard_kill_then_resume_from_periodic_checkpoint(reference_run, tmp_path):
-    process = subprocess.Popen(
-        command(tmp_path, REFERENCE + ["--checkpoint-every", "4"]),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        cwd=REPO,
-    )
+    flags = [*REFERENCE, "--checkpoint-every", "4"]
+    process = start(SCRIPT, "--run-dir", tmp_path, *flags, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wait_for_lines(tmp_path / "metrics.jsonl", 6, process)
     process.kill()
     process.wait(timeout=60)
@@ -383,7 +295,7 @@ def test_hard_kill_then_resume_from_periodic_checkpoint(reference_run, tmp_path)
     # Lines past the last checkpoint are there; resuming drops and recomputes them.
     assert len(read_metrics(tmp_path)) > load_checkpoint(tmp_path)["update"]
 
-    run(tmp_path, ["--resume", str(tmp_path)])
+    run(SCRIPT, "--run-dir", tmp_path, "--resume", str(tmp_path))
     rows, _ = check_summary_matches_metrics(tmp_path, 3, 6)
     assert untimed(rows) == untimed(read_metrics(reference_run))
 
@@ -452,26 +364,25 @@ def test_reward_to_go_is_the_reference_codes_value_target():
 
 def assert_killed_run_resumes_bit_for_bit(run_dir, flags, rows):
     """Kill -9 the run of these flags after its checkpoint at update 2, resume it: the rows of the uninterrupted run."""
-    process = subprocess.Popen(
-        command(run_dir, flags + ["--checkpoint-every", "2"]), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO
-    )
+    flags = [*flags, "--checkpoint-every", "2"]
+    process = start(SCRIPT, "--run-dir", run_dir, *flags, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wait_for_lines(run_dir / "metrics.jsonl", 3, process)
     process.kill()
     process.wait(timeout=60)
-    run(run_dir, ["--resume", str(run_dir)])
+    run(SCRIPT, "--run-dir", run_dir, "--resume", str(run_dir))
     assert untimed(read_metrics(run_dir)) == untimed(rows)
 
 
 @pytest.mark.parametrize("store_delta", [False, True], ids=["recovered displacement", "stored displacement"])
 def test_mechanic_logs_its_scale_and_resumes_bit_for_bit(store_delta, tmp_path):
-    flags = ["--env-id", "CartPole-v1", "--optimizer", "mechanic", "--num-tasks", "2", "--updates-per-task", "3"] + TINY
+    flags = [*TINY[SCRIPT], *"--env-id CartPole-v1 --optimizer mechanic --num-tasks 2 --updates-per-task 3".split()]
     flags += ["--mechanic-store-delta"] if store_delta else []
-    run(tmp_path / "whole", flags)
+    run(SCRIPT, "--run-dir", tmp_path / "whole", *flags)
     rows, summary = check_summary_matches_metrics(tmp_path / "whole", 2, 3)
     assert summary["optimizer"] == "mechanic" and summary["args"]["mechanic_store_delta"] is store_delta
     if store_delta:  # the displacement is stored, so the run differs from the default one from update 2 on
         default = tmp_path / "default"
-        run(default, [f for f in flags if f != "--mechanic-store-delta"])
+        run(SCRIPT, "--run-dir", default, *[f for f in flags if f != "--mechanic-store-delta"])
         assert [r["scale"] for r in read_metrics(default)] != [r["scale"] for r in rows]
     assert all(isinstance(row["scale"], float) and row["scale"] > 0 for row in rows)  # Mechanic's sum of s
     assert len({row["scale"] for row in rows}) == len(rows)
@@ -479,17 +390,8 @@ def test_mechanic_logs_its_scale_and_resumes_bit_for_bit(store_delta, tmp_path):
 
 
 def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resumes_bit_for_bit(tmp_path):
-    flags = [
-        "--env-id",
-        "LunarLander-v3",
-        "--optimizer",
-        "trac-official",
-        "--num-tasks",
-        "2",
-        "--updates-per-task",
-        "3",
-    ] + TINY
-    run(tmp_path / "whole", flags)
+    flags = [*TINY[SCRIPT], *"--env-id LunarLander-v3 --optimizer trac-official --num-tasks 2 --updates-per-task 3".split()]
+    run(SCRIPT, "--run-dir", tmp_path / "whole", *flags)
     rows, summary = check_summary_matches_metrics(tmp_path / "whole", 2, 3)
     assert summary["optimizer"] == "trac-official" and summary["code"]["packages"]["trac-optimizer"] == "0.0.2"
     assert sorted(os.listdir(tmp_path / "whole")) == ["checkpoint.pt", "metrics.jsonl", "summary.json"]  # no step log
@@ -501,7 +403,7 @@ def test_trac_official_is_the_authors_package_logs_its_scale_and_clips_and_resum
     checkpoint = torch.load(tmp_path / "whole" / "checkpoint.pt", weights_only=True)
     assert checkpoint["optimizer"]["_trac"]["iter_count"] == sum(-(-row["batch_size"] // 32) * 5 for row in rows)
     ours = tmp_path / "ours"  # the same seed and Adam, our TRAC: another S from the first update on
-    run(ours, [("trac" if flag == "trac-official" else flag) for flag in flags])
+    run(SCRIPT, "--run-dir", ours, *[("trac" if flag == "trac-official" else flag) for flag in flags])
     assert [row["scale"] for row in read_metrics(ours)][0] != rows[0]["scale"]
     assert_killed_run_resumes_bit_for_bit(tmp_path / "killed", flags, rows)
 
@@ -520,9 +422,9 @@ def test_trac_betas_and_eps_reach_trac_in_every_construction(tmp_path):
         p.grad = torch.ones_like(p)
     official.step()
     assert official.state["_trac"]["betas"].tolist() == pytest.approx([0.9, 0.99])
-    flags = ["--env-id", "CartPole-v1", "--num-tasks", "2", "--updates-per-task", "2"] + TINY
-    run(tmp_path / "default", flags)
-    run(tmp_path / "three", flags + ["--trac-betas", "0.9,0.99,0.999", "--trac-eps", "1e-4"])
+    flags = [*TINY[SCRIPT], *"--env-id CartPole-v1 --num-tasks 2 --updates-per-task 2".split()]
+    run(SCRIPT, "--run-dir", tmp_path / "default", *flags)
+    run(SCRIPT, "--run-dir", tmp_path / "three", *flags + ["--trac-betas", "0.9,0.99,0.999", "--trac-eps", "1e-4"])
     assert read_summary(tmp_path / "three")["args"]["trac_betas"] == "0.9,0.99,0.999"
     scales = [[row["scale"] for row in read_metrics(tmp_path / name)] for name in ("default", "three")]
     assert scales[0] != scales[1] and all(abs(s) > 1e-6 for s in scales[1])  # eps 1e-4 sets S's size, not 1e-8
@@ -530,20 +432,11 @@ def test_trac_betas_and_eps_reach_trac_in_every_construction(tmp_path):
 
 def test_learning_rate_0_is_a_frozen_initial_policy(tmp_path):
     flags = [
-        "--env-id",
-        "Acrobot-v1",
-        "--optimizer",
-        "adam",
-        "--learning-rate",
-        "0",
-        "--num-tasks",
-        "2",
-        "--updates-per-task",
-        "2",
-        "--seed",
-        "3",
-    ] + TINY
-    run(tmp_path / "frozen", flags)
+        *TINY[SCRIPT],
+        *"--env-id Acrobot-v1 --optimizer adam --learning-rate 0 --num-tasks 2 --updates-per-task 2".split(),
+    ]
+    flags += ["--seed", "3"]
+    run(SCRIPT, "--run-dir", tmp_path / "frozen", *flags)
     torch.manual_seed(3)  # as the script, before it builds the networks
     initial = script.Agent(6, 3, script.Args(env_id="Acrobot-v1")).state_dict()
     final = torch.load(tmp_path / "frozen" / "checkpoint.pt", weights_only=True)["agent"]

@@ -4,7 +4,6 @@ import json
 import math
 import os
 import signal
-import subprocess
 import sys
 import time
 import zlib
@@ -14,52 +13,24 @@ import pytest
 import torch
 
 from run_files import (  # noqa: E402
-    ENV,
     REPO,
+    TINY,
     cumulative_reward,
     finish,
     read_metrics,
     read_summary,
+    start,
     task_mean_returns,
     untimed,
     wandb_run_ids,
 )
 
-SCRIPT = REPO / "ppo_procgen_lifelong.py"
-
-# chaser ends episodes every few dozen steps under a near-random policy, so tiny runs see returns.
+SCRIPT = "ppo_procgen_lifelong.py"
 GAME = "chaser"
+# The sizes of TINY[SCRIPT], which the tests' arithmetic uses.
 NUM_ENVS, NUM_STEPS = 2, 32
 BATCH = NUM_ENVS * NUM_STEPS
 UPDATES_PER_TASK, NUM_TASKS = 3, 2
-TINY = [
-    "--env-id",
-    GAME,
-    "--num-envs",
-    str(NUM_ENVS),
-    "--num-steps",
-    str(NUM_STEPS),
-    "--num-minibatches",
-    "2",
-    "--steps-per-task",
-    str(BATCH * UPDATES_PER_TASK),
-    "--num-tasks",
-    str(NUM_TASKS),
-    "--no-cuda",
-]
-# The runs go two or more at a time on a 2-core machine; one intra-op thread each keeps torch's
-# thread pool from spinning against the other process (and against itself when cores are shared).
-
-
-def start(run_dir, *flags):
-    return subprocess.Popen(
-        [sys.executable, str(SCRIPT), *flags, "--run-dir", str(run_dir)],
-        cwd=run_dir.parent,
-        env=ENV,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
 
 
 def first_frame_fingerprint(level):
@@ -144,8 +115,12 @@ def test_env_levels_differ_and_rebuilding_does_not_leak():
 
 def test_trac_warmstart_runs_are_deterministic_and_consistent(tmp_path):
     run_a, run_b, run_official = tmp_path / "a", tmp_path / "b", tmp_path / "official"
-    flags = [*TINY, "--optimizer", "trac", "--warmstart-steps", str(BATCH)]
-    processes = [start(run_a, *flags), start(run_b, *flags), start(run_official, *flags, "--normalizer-reset-every-rollout")]
+    flags = [*TINY[SCRIPT], "--optimizer", "trac", "--warmstart-steps", str(BATCH)]
+    processes = [
+        start(SCRIPT, "--run-dir", run_a, *flags),
+        start(SCRIPT, "--run-dir", run_b, *flags),
+        start(SCRIPT, "--run-dir", run_official, *flags, "--normalizer-reset-every-rollout"),
+    ]
     fingerprints = {20: first_frame_fingerprint(20), 21: first_frame_fingerprint(21)}
     for process in processes:
         rc, stdout, stderr = finish(process)
@@ -189,7 +164,18 @@ def test_trac_warmstart_runs_are_deterministic_and_consistent(tmp_path):
 
 
 def test_adam_run_and_bad_flags_fail_fast(tmp_path):
-    adam = start(tmp_path / "adam", *TINY, "--optimizer", "adam", "--distribution-mode", "hard", "--reward-processing", "raw")
+    adam = start(
+        SCRIPT,
+        "--run-dir",
+        tmp_path / "adam",
+        *TINY[SCRIPT],
+        "--optimizer",
+        "adam",
+        "--distribution-mode",
+        "hard",
+        "--reward-processing",
+        "raw",
+    )
     bad_flags = {
         "game": ["--env-id", "pong"],
         "minibatches": ["--num-envs", "2", "--num-steps", "5", "--num-minibatches", "4"],
@@ -198,7 +184,9 @@ def test_adam_run_and_bad_flags_fail_fast(tmp_path):
         "short task": ["--num-envs", "4", "--num-steps", "64", "--steps-per-task", "100"],
         "warmstart with adam": ["--optimizer", "adam", "--warmstart-steps", "1000"],
     }
-    failing = {name: start(tmp_path / name.replace(" ", "_"), *flags) for name, flags in bad_flags.items()}
+    failing = {
+        name: start(SCRIPT, "--run-dir", tmp_path / name.replace(" ", "_"), *flags) for name, flags in bad_flags.items()
+    }
     for name, process in failing.items():
         rc, stdout, stderr = finish(process)
         assert rc == 2, name
@@ -225,7 +213,7 @@ def test_sigterm_with_wandb_then_resume_completes_the_schedule(tmp_path):
     stop_signal, track, run_dir = signal.SIGTERM, True, tmp_path / "run"
     updates_per_task = 4
     flags = [
-        *TINY,
+        *TINY[SCRIPT],
         "--steps-per-task",
         str(BATCH * updates_per_task),
         "--optimizer",
@@ -234,7 +222,7 @@ def test_sigterm_with_wandb_then_resume_completes_the_schedule(tmp_path):
         "0",
         "--track",
     ]
-    process = start(run_dir, *flags)
+    process = start(SCRIPT, "--run-dir", run_dir, *flags)
     metrics = run_dir / "metrics.jsonl"
     deadline = time.time() + 90
     while not (metrics.exists() and metrics.read_text().count("\n") >= 1):
@@ -255,7 +243,7 @@ def test_sigterm_with_wandb_then_resume_completes_the_schedule(tmp_path):
     with open(metrics, "a") as f:
         f.write(json.dumps({"update": interrupted_at + 1, "bogus": True}) + "\n")
         f.write('{"update": ')
-    rc, stdout, stderr = finish(start(run_dir, "--resume", str(run_dir), "--no-cuda"))
+    rc, stdout, stderr = finish(start(SCRIPT, "--run-dir", run_dir, "--resume", str(run_dir), "--no-cuda"))
     assert rc == 0, stderr
     rows = read_metrics(run_dir)
     assert [r["update"] for r in rows] == list(range(1, updates_per_task * NUM_TASKS + 1))
