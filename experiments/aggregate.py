@@ -453,6 +453,69 @@ def per_task_tables(runs: list, groups: dict, all_methods: list, decimals: int) 
     return "\n".join(out)
 
 
+def optimizer_steps(row: dict, args: dict) -> int:
+    """The optimizer steps of one update: epochs x minibatches (control: of --minibatch-size rows of its batch)."""
+    if "num_minibatches" in args:
+        return args["update_epochs"] * args["num_minibatches"]
+    return args["update_epochs"] * math.ceil(row["batch_size"] / args["minibatch_size"])
+
+
+def scale_stats(run: Run) -> dict:
+    """How a run's S sat at 0 (None for a run without S): the share of updates that ended with S <= 0, the update from
+    which every update ended so (the authors' absorbing reset; None if S rose again), and, where the run logs
+    scale_clips, the share of optimizer steps it counts (ours: a step whose new S was clipped to 0; trac-official: a
+    step after which S <= 0)."""
+    rows = [row for row in run.rows if row.get("scale") is not None]
+    if not rows:
+        return None
+    at_zero = [row["scale"] <= 0 for row in rows]
+    positive = [row["update"] for row, zero in zip(rows, at_zero) if not zero]
+    stuck_from = (positive[-1] + 1 if positive else rows[0]["update"]) if at_zero[-1] else None
+    counted = [row for row in rows if row.get("scale_clips") is not None]
+    steps = sum(optimizer_steps(row, run.summary["args"]) for row in counted)
+    clipped = sum(row["scale_clips"] for row in counted) / steps if counted and len(counted) == len(rows) else None
+    return {"clipped_share": clipped, "zero_share": sum(at_zero) / len(rows), "stuck_from": stuck_from}
+
+
+def scale_clips_table(runs: list, groups: dict, methods: list) -> str:
+    """One row per env and method that logs S: how often and how long it sat at 0 (– where no run logs scale_clips)."""
+    rows = []
+    for env in ordered_envs(runs):
+        for method in methods:
+            stats = [scale_stats(run) for run in groups.get((env, method), [])]
+            stats = [s for s in stats if s is not None]
+            if not stats:
+                continue
+            stuck = sorted(s["stuck_from"] for s in stats if s["stuck_from"] is not None)
+            rows.append(
+                [
+                    env,
+                    method,
+                    cell([100 * s["clipped_share"] for s in stats if s["clipped_share"] is not None], 2),
+                    f"{sum(s['zero_share'] > 0 for s in stats)} of {len(stats)}",
+                    cell([100 * s["zero_share"] for s in stats], 2),
+                    f"{len(stuck)} of {len(stats)}" + (f" (updates {', '.join(map(str, stuck))})" if stuck else ""),
+                ]
+            )
+    header = [
+        "env",
+        "method",
+        "% of steps at S = 0 (scale_clips)",
+        "runs with an update ending at S <= 0",
+        "% of such updates",
+    ]
+    header.append("stuck at S <= 0")
+    return "\n".join(
+        [
+            "### The scale S at 0: % of optimizer steps counted by scale_clips and % of updates ending with S <= 0 "
+            "(mean ± standard error over seeds, number of seeds), and the runs whose S stayed <= 0 from an update to "
+            "the end (from which update)",
+            "",
+            markdown_table(header, rows),
+        ]
+    )
+
+
 def return_range(groups: dict, env: str, methods: list) -> tuple:
     """The lowest and highest episode_return of any update of any run of env and those methods."""
     returns = [
@@ -575,6 +638,9 @@ def main() -> None:
         "--difference", action="store_true", help="also print --ours minus each other method, with a 95%% confidence interval"
     )
     parser.add_argument(
+        "--scale-clips", action="store_true", help="also print how often and how long TRAC's S sat at 0 (scale_clips)"
+    )
+    parser.add_argument(
         "--best-setting",
         metavar="METHOD",
         help="print only '<env> <value>' lines: the best value of METHOD's swept parameter per env",
@@ -609,6 +675,8 @@ def main() -> None:
         print("\n" + difference_table(runs, groups, methods, args.scale, args.decimals, args.ours))
     if args.per_task:
         print("\n" + per_task_tables(runs, groups, methods, args.decimals))
+    if args.scale_clips:
+        print("\n" + scale_clips_table(runs, groups, methods))
 
 
 if __name__ == "__main__":

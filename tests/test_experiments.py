@@ -1230,3 +1230,33 @@ def test_reference_runs_compare_sees_a_changed_number_and_ignores_timing(tmp_pat
     result = tool("reference_runs.py", "--compare", tmp_path / "before", tmp_path / "moved", expect_rc=1)
     assert "control-trac: DIFFERENT (2 vs 2 rows; first difference: row, field (1, 'episode_return'))" in result.stdout
     assert result.stdout.count("SAME") == len(reference_runs.RUNS) - 1
+
+
+def test_scale_clips_table_counts_steps_updates_and_the_absorbing_reset_by_hand(tmp_path):
+    # Control: 5 epochs x ceil(batch / 32) steps an update. Run a: S at 0 after updates 2 and 4 to the end
+    # (stuck from update 4); 3 + 10 of its 5 + 10 + 5 + 10 + 5 steps counted. Run b: S never at 0, nothing counted.
+    args = {"update_epochs": 5, "minibatch_size": 32}
+    batches, scales_a, clips_a = [32, 64, 32, 64, 40], [0.5, 0.0, 0.2, -1e-8, 0.0], [0, 3, 0, 10, 0]
+
+    def make(scales, clips):
+        rows = [
+            {"update": u + 1, "batch_size": b, "scale": s, "scale_clips": c}
+            for u, (b, s, c) in enumerate(zip(batches, scales, clips))
+        ]
+        return aggregate.Run("x", {"args": args}, rows, "control", "CartPole-v1", "trac", 1)
+
+    a, b = aggregate.scale_stats(make(scales_a, clips_a)), aggregate.scale_stats(make([0.1] * 5, [0] * 5))
+    assert a == {"clipped_share": 13 / 40, "zero_share": 3 / 5, "stuck_from": 4}
+    assert b == {"clipped_share": 0.0, "zero_share": 0.0, "stuck_from": None}
+    # Without scale_clips (runs made before it was logged) the share of steps is unknown; without S, no stats.
+    old = make(scales_a, clips_a)
+    old.rows = [{k: v for k, v in row.items() if k != "scale_clips"} for row in old.rows]
+    assert aggregate.scale_stats(old) == {"clipped_share": None, "zero_share": 3 / 5, "stuck_from": 4}
+    adam = make([None] * 5, [None] * 5)
+    assert aggregate.scale_stats(adam) is None
+    # Procgen and Atari: epochs x --num-minibatches steps an update, whatever the batch.
+    assert aggregate.optimizer_steps({"batch_size": 999}, {"update_epochs": 3, "num_minibatches": 8}) == 24
+    groups = {("CartPole-v1", "trac"): [make(scales_a, clips_a), make([0.1] * 5, [0] * 5)]}
+    table = aggregate.scale_clips_table(list(groups.values())[0], groups, ["trac"])
+    row = table.splitlines()[-1]
+    assert row == "| CartPole-v1 | trac | 16.25 ± 16.25 (2) | 1 of 2 | 30.00 ± 30.00 (2) | 1 of 2 (updates 4) |", row
