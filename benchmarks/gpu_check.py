@@ -31,38 +31,10 @@ SCRIPT_RUNS = {
     "ppo_atari_lifelong.py": ["--games", "atari6", "--num-tasks", "1", "--steps-per-task", "12000"],
 }
 QUICK_SCRIPT_RUNS = {
-    "ppo_procgen_lifelong.py": [
-        "--env-id",
-        "chaser",
-        "--num-tasks",
-        "1",
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "16",
-        "--num-minibatches",
-        "2",
-        "--steps-per-task",
-        "64",
-    ],
-    "ppo_atari_lifelong.py": [
-        "--games",
-        "Qbert",
-        "--num-tasks",
-        "1",
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "16",
-        "--num-minibatches",
-        "2",
-        "--update-epochs",
-        "1",
-        "--steps-per-task",
-        "64",
-        "--preprocessing",
-        "deepmind",
-    ],
+    "ppo_procgen_lifelong.py": "--env-id chaser --num-tasks 1 --num-envs 2 --num-steps 16 --num-minibatches 2 "
+    "--steps-per-task 64".split(),
+    "ppo_atari_lifelong.py": "--games Qbert --num-tasks 1 --num-envs 2 --num-steps 16 --num-minibatches 2 --update-epochs 1 "
+    "--steps-per-task 64 --preprocessing deepmind".split(),
 }
 
 

@@ -17,51 +17,14 @@ from concurrent.futures import ThreadPoolExecutor
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TIMING_FIELDS = ("sps", "env_time_s", "inference_time_s", "update_time_s")
-CONTROL = [
-    "ppo_control_lifelong.py",
-    "--env-id",
-    "CartPole-v1",
-    "--num-tasks",
-    "2",
-    "--updates-per-task",
-    "5",
-    "--max-episode-steps",
-    "50",
-]
-PROCGEN = [
-    "ppo_procgen_lifelong.py",
-    "--env-id",
-    "chaser",
-    "--num-envs",
-    "2",
-    "--num-steps",
-    "16",
-    "--num-minibatches",
-    "2",
-    "--steps-per-task",
-    "96",
-    "--num-tasks",
-    "2",
-]
-ATARI = [
-    "ppo_atari_lifelong.py",
-    "--games",
-    "UpNDown,Galaxian",
-    "--num-tasks",
-    "2",
-    "--num-envs",
-    "2",
-    "--num-steps",
-    "16",
-    "--num-minibatches",
-    "2",
-    "--update-epochs",
-    "1",
-    "--steps-per-task",
-    "96",
-    "--max-episode-frames",
-    "64",
-]
+CONTROL = "ppo_control_lifelong.py --env-id CartPole-v1 --num-tasks 2 --updates-per-task 5 --max-episode-steps 50".split()
+PROCGEN = (
+    "ppo_procgen_lifelong.py --env-id chaser --num-envs 2 --num-steps 16 --num-minibatches 2 --steps-per-task 96 --num-tasks 2"
+).split()
+ATARI = (
+    "ppo_atari_lifelong.py --games UpNDown,Galaxian --num-tasks 2 --num-envs 2 --num-steps 16 --num-minibatches 2 "
+    "--update-epochs 1 --steps-per-task 96 --max-episode-frames 64"
+).split()
 RUNS = {
     "control-adam": CONTROL + ["--optimizer", "adam"],
     "control-trac": CONTROL + ["--optimizer", "trac"],
