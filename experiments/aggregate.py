@@ -462,7 +462,8 @@ def optimizer_steps(row: dict, args: dict) -> int:
 
 def scale_stats(run: Run) -> dict:
     """How a run's S sat at 0 (None for a run without S): the share of updates that ended with S <= 0, the update from
-    which every update ended so (the authors' absorbing reset; None if S rose again), and, where the run logs
+    which every update ended so (the authors' absorbing reset; None if S rose again), the median S of the updates'
+    ends (near 0: the weights near their initial point, theta_ref + S * displacement), and, where the run logs
     scale_clips, the share of optimizer steps it counts (ours: a step whose new S was clipped to 0; trac-official: a
     step after which S <= 0)."""
     rows = [row for row in run.rows if row.get("scale") is not None]
@@ -474,7 +475,8 @@ def scale_stats(run: Run) -> dict:
     counted = [row for row in rows if row.get("scale_clips") is not None]
     steps = sum(optimizer_steps(row, run.summary["args"]) for row in counted)
     clipped = sum(row["scale_clips"] for row in counted) / steps if counted and len(counted) == len(rows) else None
-    return {"clipped_share": clipped, "zero_share": sum(at_zero) / len(rows), "stuck_from": stuck_from}
+    median = float(np.median([row["scale"] for row in rows]))
+    return {"clipped_share": clipped, "zero_share": sum(at_zero) / len(rows), "stuck_from": stuck_from, "median": median}
 
 
 def scale_clips_table(runs: list, groups: dict, methods: list) -> str:
@@ -495,6 +497,7 @@ def scale_clips_table(runs: list, groups: dict, methods: list) -> str:
                     f"{sum(s['zero_share'] > 0 for s in stats)} of {len(stats)}",
                     cell([100 * s["zero_share"] for s in stats], 2),
                     f"{len(stuck)} of {len(stats)}" + (f" (updates {', '.join(map(str, stuck))})" if stuck else ""),
+                    "{:.2g} [{:.2g}, {:.2g}]".format(*np.percentile([s["median"] for s in stats], [50, 0, 100])),
                 ]
             )
     header = [
@@ -504,12 +507,12 @@ def scale_clips_table(runs: list, groups: dict, methods: list) -> str:
         "runs with an update ending at S <= 0",
         "% of such updates",
     ]
-    header.append("stuck at S <= 0")
+    header += ["stuck at S <= 0", "median S of an update's end: median [min, max] over seeds"]
     return "\n".join(
         [
             "### The scale S at 0: % of optimizer steps counted by scale_clips and % of updates ending with S <= 0 "
             "(mean ± standard error over seeds, number of seeds), and the runs whose S stayed <= 0 from an update to "
-            "the end (from which update)",
+            "the end (from which update), and the median over a run's updates of S at the update's end",
             "",
             markdown_table(header, rows),
         ]

@@ -1246,12 +1246,12 @@ def test_scale_clips_table_counts_steps_updates_and_the_absorbing_reset_by_hand(
         return aggregate.Run("x", {"args": args}, rows, "control", "CartPole-v1", "trac", 1)
 
     a, b = aggregate.scale_stats(make(scales_a, clips_a)), aggregate.scale_stats(make([0.1] * 5, [0] * 5))
-    assert a == {"clipped_share": 13 / 40, "zero_share": 3 / 5, "stuck_from": 4}
-    assert b == {"clipped_share": 0.0, "zero_share": 0.0, "stuck_from": None}
+    assert a == {"clipped_share": 13 / 40, "zero_share": 3 / 5, "stuck_from": 4, "median": 0.0}
+    assert b == {"clipped_share": 0.0, "zero_share": 0.0, "stuck_from": None, "median": 0.1}
     # Without scale_clips (runs made before it was logged) the share of steps is unknown; without S, no stats.
     old = make(scales_a, clips_a)
     old.rows = [{k: v for k, v in row.items() if k != "scale_clips"} for row in old.rows]
-    assert aggregate.scale_stats(old) == {"clipped_share": None, "zero_share": 3 / 5, "stuck_from": 4}
+    assert aggregate.scale_stats(old) == {"clipped_share": None, "zero_share": 3 / 5, "stuck_from": 4, "median": 0.0}
     adam = make([None] * 5, [None] * 5)
     assert aggregate.scale_stats(adam) is None
     # Procgen and Atari: epochs x --num-minibatches steps an update, whatever the batch.
@@ -1259,4 +1259,6 @@ def test_scale_clips_table_counts_steps_updates_and_the_absorbing_reset_by_hand(
     groups = {("CartPole-v1", "trac"): [make(scales_a, clips_a), make([0.1] * 5, [0] * 5)]}
     table = aggregate.scale_clips_table(list(groups.values())[0], groups, ["trac"])
     row = table.splitlines()[-1]
-    assert row == "| CartPole-v1 | trac | 16.25 ± 16.25 (2) | 1 of 2 | 30.00 ± 30.00 (2) | 1 of 2 (updates 4) |", row
+    assert (
+        row == "| CartPole-v1 | trac | 16.25 ± 16.25 (2) | 1 of 2 | 30.00 ± 30.00 (2) | 1 of 2 (updates 4) | 0.05 [0, 0.1] |"
+    ), row
