@@ -472,9 +472,10 @@ def scale_stats(run: Run) -> dict:
     at_zero = [row["scale"] <= 0 for row in rows]
     positive = [row["update"] for row, zero in zip(rows, at_zero) if not zero]
     stuck_from = (positive[-1] + 1 if positive else rows[0]["update"]) if at_zero[-1] else None
-    counted = [row for row in rows if row.get("scale_clips") is not None]
-    steps = sum(optimizer_steps(row, run.summary["args"]) for row in counted)
-    clipped = sum(row["scale_clips"] for row in counted) / steps if counted and len(counted) == len(rows) else None
+    clipped = None  # a share of steps only where every update counted them
+    if all(row.get("scale_clips") is not None for row in rows):
+        steps = sum(optimizer_steps(row, run.summary["args"]) for row in rows)
+        clipped = sum(row["scale_clips"] for row in rows) / steps
     median = float(np.median([row["scale"] for row in rows]))
     return {"clipped_share": clipped, "zero_share": sum(at_zero) / len(rows), "stuck_from": stuck_from, "median": median}
 
@@ -506,8 +507,9 @@ def scale_clips_table(runs: list, groups: dict, methods: list) -> str:
         "% of steps at S = 0 (scale_clips)",
         "runs with an update ending at S <= 0",
         "% of such updates",
+        "stuck at S <= 0",
+        "median S of an update's end: median [min, max] over seeds",
     ]
-    header += ["stuck at S <= 0", "median S of an update's end: median [min, max] over seeds"]
     return "\n".join(
         [
             "### The scale S at 0: % of optimizer steps counted by scale_clips and % of updates ending with S <= 0 "

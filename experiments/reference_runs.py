@@ -49,9 +49,14 @@ def run(name: str, out: str) -> str:
     return f"{name}: {'ok' if result.returncode == 0 else 'FAILED ' + result.stderr.strip()[-500:]}"
 
 
+def untimed(rows: list) -> list:
+    """Metrics rows without the fields that measure time (they differ between two runs of one seed)."""
+    return [{k: v for k, v in row.items() if k not in TIMING_FIELDS} for row in rows]
+
+
 def untimed_rows(run_dir: str) -> list:
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [{k: v for k, v in json.loads(line).items() if k not in TIMING_FIELDS} for line in f]
+        return untimed([json.loads(line) for line in f])
 
 
 def compare(before: str, after: str) -> bool:

@@ -10,6 +10,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "experiments"))
 from aggregate import cumulative_reward, task_mean_returns  # noqa: E402, F401  (for the script tests)
+from reference_runs import untimed  # noqa: E402, F401  (metrics rows without their timing fields)
 from sweep import read_summary  # noqa: E402, F401  (the one reader of summary.json)
 
 # For the scripts run as subprocesses: one torch thread (on a loaded 2-core machine OpenMP's spinning
@@ -18,20 +19,20 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline", "WANDB_SIL
 
 
 SCRIPTS = ("ppo_control_lifelong.py", "ppo_procgen_lifelong.py", "ppo_atari_lifelong.py")
-# Each script's tiny run: 2 tasks of 3 updates, on 2 envs (control: its episodes' length), episodes short enough to end
-# in every rollout. Every script test starts from these flags; tyro keeps a flag's last value, so a test names only what
-# it changes after them (`*TINY[script], "--num-tasks", "3"`).
+# Each script's tiny run on the CPU: 2 tasks of 3 updates, 2 envs, episodes short enough to end in every rollout.
+# Every script test starts from these flags; tyro keeps a flag's last value, so a test names only what it changes
+# after them (`*TINY[script], "--num-tasks", "3"`).
 TINY = {
-    "ppo_control_lifelong.py": "--env-id CartPole-v1 --num-tasks 2 --updates-per-task 3 --max-episode-steps 50".split(),
+    "ppo_control_lifelong.py": "--env-id CartPole-v1 --num-tasks 2 --updates-per-task 3 --max-episode-steps 50 "
+    "--no-cuda".split(),
     # chaser ends episodes every few dozen steps under a near-random policy, so tiny runs see returns.
     "ppo_procgen_lifelong.py": "--env-id chaser --num-envs 2 --num-steps 32 --num-minibatches 2 --steps-per-task 192 "
-    "--num-tasks 2".split(),
+    "--num-tasks 2 --no-cuda".split(),
     # Two 6-action games that score within a few steps of random play (in multiples of 10 points), 128-frame (32-step)
     # episodes that end inside every 32-step rollout, and 84x84 frames, fast on a CPU.
     "ppo_atari_lifelong.py": "--games UpNDown,Galaxian --num-tasks 2 --num-envs 2 --num-steps 32 --num-minibatches 2 "
-    "--update-epochs 1 --steps-per-task 192 --max-episode-frames 128 --preprocessing deepmind".split(),
+    "--update-epochs 1 --steps-per-task 192 --max-episode-frames 128 --preprocessing deepmind --no-cuda".split(),
 }
-TINY = {script: [*flags, "--no-cuda"] for script, flags in TINY.items()}
 TINY_UPDATES = 6
 
 
@@ -69,11 +70,3 @@ def wandb_run_ids(run_dir):
     <run dir>/wandb/offline-run-<time>-<id>."""
     names = sorted(os.listdir(os.path.join(run_dir, "wandb")))
     return [name.rsplit("-", 1)[1] for name in names if name.startswith("offline-run-")]
-
-
-# The fields of a metrics row that measure time: they differ between two runs of the same seed.
-TIMING_FIELDS = ("sps", "env_time_s", "inference_time_s", "update_time_s")
-
-
-def untimed(rows):
-    return [{k: v for k, v in row.items() if k not in TIMING_FIELDS} for row in rows]
