@@ -70,3 +70,6 @@ $S $ALL $OUT --methods frozen --seeds 1-5
 # -400 floor, at 17-25 minutes a run).
 $S --envs CartPole-v1 --out results/control-gravity --methods frozen --seeds 1-5 -- --shift gravity
 $S --envs LunarLander-v3,CartPole-v1 $OUT --methods frozen --seeds 6-10
+# (c, extended) At 10 seeds ours against the authors' package on LunarLander is unresolved (-85k
+# [-239k, +69k], p 0.24), so seeds 11-20 there, as (c) plans; CartPole and Acrobot are level at 10.
+$S --envs LunarLander-v3 $OUT --methods trac_official --seeds 11-20
