@@ -66,7 +66,7 @@ for betas in 0.9,0.99,0.999 0.9999,0.99999,0.999999; do
 done
 $S $ALL $OUT --methods frozen --seeds 1-5
 # The floor beside the other tables: the frozen policy under the gravity shift, and at the held-out
-# table's seeds 6-10 (CartPole and LunarLander; on Acrobot seeds 1-3 score -399.6 ± 0.1 an update, the
+# table's seeds 6-10 (CartPole and LunarLander; on Acrobot seeds 1-5 score -399.7 ± 0.1 an update, the
 # -400 floor, at 17-25 minutes a run).
 $S --envs CartPole-v1 --out results/control-gravity --methods frozen --seeds 1-5 -- --shift gravity
 $S --envs LunarLander-v3,CartPole-v1 $OUT --methods frozen --seeds 6-10
