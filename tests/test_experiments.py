@@ -1232,6 +1232,43 @@ def test_reference_runs_compare_sees_a_changed_number_and_ignores_timing(tmp_pat
     assert result.stdout.count("SAME") == len(reference_runs.RUNS) - 1
 
 
+def test_reset_split_splits_each_seed_at_the_others_first_update_at_zero_by_hand(tmp_path):
+    # Seeds 1-2: the other's S first ends an update <= 0 at update 3 and 5 (it rises again after); seeds 3-4: never.
+    # Other minus ours per update: before it +2 and +1, from it on +10 and +20.
+    official = {"optimizer": "trac-official"}
+    seeds = {
+        1: ([10] * 6, [12, 12, 20, 20, 20, 20], [0.1, 0.1, -1e-8, 0.0, 0.1, 0.1]),
+        2: ([5] * 6, [6, 6, 6, 6, 25, 25], [0.1, 0.1, 0.1, 0.1, 0.0, 0.2]),
+        3: ([30] * 6, [20] * 6, [0.1] * 6),
+        4: ([30] * 6, [25] * 6, [0.1] * 6),
+    }
+    for seed, (ours, other, scales) in seeds.items():
+        write_run(tmp_path, "CartPole-v1", TRAC, seed, ours, scales=[0.05] * 6)
+        write_run(tmp_path, "CartPole-v1", official, seed, other, scales=scales)
+    out = tool("reset_split.py", tmp_path, "--scale", 1, "--decimals", 0).stdout
+    assert "| 1 | 60 | 104 | -44 | 33.33 | 3 | 2.0 | 10.0 |" in out, out
+    assert "| 2 | 30 | 74 | -44 | 16.67 | 5 | 1.0 | 20.0 |" in out, out
+    assert "| 3 | 180 | 120 | +60 | 0.00 | – | – | – |" in out, out
+
+    def paired(values, decimals):
+        test = stats.ttest_1samp(values, 0.0)
+        low, high = test.confidence_interval(0.95)
+        return f"{np.mean(values):+.{decimals}f} [{low:+.{decimals}f}, {high:+.{decimals}f}], p {test.pvalue:.2g}"
+
+    assert f"over the 2 seeds where it happens: {paired([10, 20], 1)}, above 0 at 2 of 2" in out, out
+    assert f"the same before that update: {paired([2, 1], 1)}, above 0 at 2 of 2" in out, out
+    assert f"never ends an update at or below 0: {paired([60, 30], 0)}, above 0 at 2 of 2" in out, out
+    # No scale_clips in these runs: the share of updates ending at S <= 0 stands in for the share of steps.
+    rho = stats.spearmanr([2 / 6, 1 / 6, 0, 0], [-44, -44, 60, 30])
+    assert f"over 4 seeds: {rho.statistic:.2f} (p {rho.pvalue:.2g})" in out, out
+    # Bad input fails in one line: a method without S to split at, a method without runs, a scale of 0.
+    write_run(tmp_path, "CartPole-v1", ADAM, 1, [1] * 6)
+    assert "CartPole-v1: adam's runs log no scale S" in tool("reset_split.py", tmp_path, "--other", "adam", expect_rc=2).stderr
+    error = tool("reset_split.py", tmp_path, "--other", "crelu", expect_rc=2).stderr
+    assert "no env has runs of both trac and crelu" in error, error
+    assert "--scale must be positive" in tool("reset_split.py", tmp_path, "--scale", 0, expect_rc=2).stderr
+
+
 def test_scale_clips_table_counts_steps_updates_and_the_absorbing_reset_by_hand(tmp_path):
     # Control: 5 epochs x ceil(batch / 32) steps an update. Run a: S at 0 after updates 2 and 4 to the end
     # (stuck from update 4); 3 + 10 of its 5 + 10 + 5 + 10 + 5 steps counted. Run b: S never at 0, nothing counted.
