@@ -20,7 +20,8 @@ import argparse
 import numpy as np
 from scipy import stats
 
-from aggregate import carried_returns, group_runs, load_runs, markdown_table, ordered_envs, parse_seeds, scale_stats
+from aggregate import carried_returns, group_runs, load_runs, markdown_table, ordered_envs, scale_stats
+from sweep import parse_seeds
 
 
 def first_update_at_zero(run) -> int:
@@ -42,6 +43,7 @@ def seed_rows(ours: dict, other: dict, scale: float) -> list:
                 "seed": seed,
                 "ours": mine.sum() / scale,
                 "other": theirs.sum() / scale,
+                "difference": (mine.sum() - theirs.sum()) / scale,
                 "share_at_zero": zero["clipped_share"] if zero["clipped_share"] is not None else zero["zero_share"],
                 "updates_at_zero": zero["zero_share"],
                 "first": first,
@@ -82,7 +84,7 @@ def report(env: str, rows: list, ours: str, other: str, scale: float, decimals: 
             str(r["seed"]),
             number(r["ours"]),
             number(r["other"]),
-            f"{r['ours'] - r['other']:+.{decimals}f}",
+            f"{r['difference']:+.{decimals}f}",
             number(100 * r["updates_at_zero"], 2),
             "–" if r["first"] is None else str(r["first"]),
             number(r["before"], 1),
@@ -92,9 +94,8 @@ def report(env: str, rows: list, ours: str, other: str, scale: float, decimals: 
     ]
     touched = [r for r in rows if r["first"] is not None]
     never = [r for r in rows if r["first"] is None]
-    differences = [r["ours"] - r["other"] for r in rows]
     shares = [r["share_at_zero"] for r in rows]
-    rho = stats.spearmanr(shares, differences) if len(rows) > 2 and len(set(shares)) > 1 else None
+    rho = stats.spearmanr(shares, [r["difference"] for r in rows]) if len(rows) > 2 and len(set(shares)) > 1 else None
     lines = [
         f"### {env}: {ours} against {other}, split at {other}'s first update ending with S <= 0 "
         f"(cumulative rewards divided by {scale:g})",
@@ -105,7 +106,7 @@ def report(env: str, rows: list, ours: str, other: str, scale: float, decimals: 
         f"{len(touched)} seeds where it happens: {paired([r['after'] for r in touched], 1)}",
         f"- the same before that update: {paired([r['before'] for r in touched if r['before'] is not None], 1)}",
         f"- {ours} - {other}, cumulative reward, over the {len(never)} seeds where {other}'s S never ends an update "
-        f"at or below 0: {paired([r['ours'] - r['other'] for r in never], decimals)}",
+        f"at or below 0: {paired([r['difference'] for r in never], decimals)}",
         f"- Spearman's rho between {other}'s share of steps at S = 0 and {ours} - {other}, over {len(rows)} seeds: "
         + ("–" if rho is None else f"{rho.statistic:.2f} (p {rho.pvalue:.2g})"),
     ]
