@@ -11,17 +11,11 @@ level with fresh episodes, so a resumed run follows the same schedule, but not b
 
 import contextlib
 import dataclasses
-import fcntl
-import importlib.metadata
 import io
-import json
 import math
 import os
-import shutil
 import signal
-import subprocess
 import sys
-import tempfile
 import time
 import warnings
 import zlib
@@ -33,7 +27,6 @@ signal.signal(signal.SIGINT, lambda signum, frame: sys.exit(print("\ninterrupted
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
 
 from trac import TRAC
 
@@ -98,9 +91,9 @@ class Args:
     optimizer: Literal["adam", "trac"] = "trac"
     """adam: Adam alone; trac: TRAC wrapping the same Adam"""
     learning_rate: float = 1e-3
-    """Adam's learning rate (constant: a lifelong run has no end to anneal towards)"""
+    """Adam's learning rate, alone or inside TRAC (constant: a lifelong run has no end to anneal towards)"""
     adam_eps: float = 1e-5
-    """Adam's epsilon"""
+    """the epsilon of Adam alone (and of the warm start's Adam)"""
     trac_adam_eps: float = 1e-8
     """the epsilon of the Adam inside TRAC (the official code: torch's default)"""
     trac_betas: str = "0.9,0.99,0.999,0.9999,0.99999,0.999999"
@@ -160,9 +153,9 @@ def parse_betas(text: str) -> tuple:
 
 
 def validate_args(args: Args) -> None:
-    """Refuse, in one line, flags that cannot make a run."""
+    """A ValueError, its message one line, for flags that cannot make a run (parse_cli refuses them with it)."""
     if args.env_id not in PROCGEN_GAMES:
-        refuse(f"unknown Procgen game {args.env_id!r}; choose one of {', '.join(PROCGEN_GAMES)}")
+        raise ValueError(f"unknown Procgen game {args.env_id!r}; choose one of {', '.join(PROCGEN_GAMES)}")
     for rule, holds, names in (  # before the checks below, which divide by some of these
         (
             "positive",
@@ -190,31 +183,31 @@ def validate_args(args: Args) -> None:
     ):
         for name in names:
             if not holds(getattr(args, name)):
-                refuse(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
+                raise ValueError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
     if args.first_level + args.num_tasks - 1 > MAX_LEVEL:
-        refuse(f"--first-level + --num-tasks - 1 must be at most {MAX_LEVEL} (Procgen level seeds are C ints)")
+        raise ValueError(f"--first-level + --num-tasks - 1 must be at most {MAX_LEVEL} (Procgen level seeds are C ints)")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
-        refuse(
+        raise ValueError(
             f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) "
             f"is not divisible by --num-minibatches {args.num_minibatches}"
         )
     if args.steps_per_task < batch_size:
-        refuse(f"--steps-per-task {args.steps_per_task} is smaller than one batch ({batch_size} steps)")
+        raise ValueError(f"--steps-per-task {args.steps_per_task} is smaller than one batch ({batch_size} steps)")
     if args.norm_adv and batch_size < 2:  # the std of one advantage is NaN: every update would be NaN
-        refuse(
+        raise ValueError(
             f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) is too small to "
             "normalize advantages over: at least 2 steps, or --no-norm-adv"
         )
     if args.warmstart_steps > 0 and args.optimizer != "trac":
-        refuse("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
+        raise ValueError("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
     if not parse_betas(args.trac_betas) or not all(0 <= beta < 1 for beta in parse_betas(args.trac_betas)):
-        refuse(f"--trac-betas must be comma-separated numbers in [0, 1), got {args.trac_betas!r}")
+        raise ValueError(f"--trac-betas must be comma-separated numbers in [0, 1), got {args.trac_betas!r}")
     for name in ("trac_betas", "trac_eps"):
         if getattr(args, name) != getattr(Args, name) and args.optimizer != "trac":
-            refuse(f"--{name.replace('_', '-')} needs --optimizer trac, got {args.optimizer}")
+            raise ValueError(f"--{name.replace('_', '-')} needs --optimizer trac, got {args.optimizer}")
     if args.warmstart_steps >= args.num_tasks * (args.steps_per_task // batch_size) * batch_size:
-        refuse(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
+        raise ValueError(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
 
 
 def memory_needs(args: Args) -> dict:
@@ -352,274 +345,8 @@ def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
     return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps) if use_trac else base
 
 
-# ==================================================================================================
-# Run bookkeeping: run dir, metrics, checkpoint, resume, signals, summary, W&B. Byte-identical in the
-# three lifelong scripts (tests/test_bookkeeping.py checks it): a fork edits the algorithm, not this.
-# ==================================================================================================
-SCRIPT = os.path.basename(__file__)
-CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other formats are refused
-RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
-SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
-PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "mechanic-pytorch", "trac-optimizer", "tyro")
-
-
-def strict_json(value, **dumps_args) -> str:
-    """JSON that every parser reads: NaN and inf become null (json.dumps writes them as bare words); the rest unchanged."""
-    return json.dumps(json.loads(json.dumps(value), parse_constant=lambda _: None), **dumps_args)
-
-
-def refuse(message: str) -> None:
-    """Stop before any work starts: one line on stderr, exit code 2."""
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
-def parse_cli():
-    """(args, checkpoint): the command line's flags, or with --resume the run's own; refused in one line if unusable."""
-    args, checkpoint = tyro.cli(Args), None
-    if args.resume is not None:
-        run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
-        if args.run_dir is not None and os.path.realpath(args.run_dir) != os.path.realpath(run_dir):
-            refuse(f"--run-dir {args.run_dir} cannot be given beside --resume {run_dir}: a run continues in its own dir")
-        if os.path.exists(path):
-            try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
-                checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-                found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
-            except Exception as error:
-                checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
-            if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
-                refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
-        try:  # without a checkpoint (killed before the first, or kept without), a run is in its summary's flags
-            summary = json.load(open(os.path.join(run_dir, "summary.json")))
-            saved, completed = checkpoint["args"] if checkpoint else summary["args"], summary.get("completed") is True
-            default = Args(**{**saved, "resume": run_dir, "run_dir": run_dir})  # TypeError: another script's flags
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            refuse(f"--resume {run_dir}: no run of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
-        args = tyro.cli(Args, default=default)  # the command line's flags over the run's
-        for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
-            if getattr(args, name) != saved[name]:
-                refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; see --help)")
-        metrics = os.path.join(run_dir, "metrics.jsonl")  # cut to the checkpoint's rows when the run starts
-        if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
-            refuse(
-                f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
-                "were lost; start it over in a new --run-dir"
-            )
-        if completed:  # never started over, nor touched: one line, exit code 0
-            sys.exit(print(f"{run_dir} holds a completed run ({summary.get('updates')} updates): nothing to resume"))
-    for name, value in dataclasses.asdict(args).items():
-        if isinstance(value, float) and not math.isfinite(value):
-            refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
-    if not 0 <= args.seed < 2**32:
-        refuse(f"--seed must be in [0, 2**32), got {args.seed}")
-    validate_args(args)
-    needs, memory = memory_needs(args), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
-        memory = min(memory, torch.cuda.mem_get_info()[1])
-    if sum(needs.values()) > memory:
-        refuse(
-            f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
-            f"machine has {memory / 2**30:.1f} GiB"
-        )
-    return args, checkpoint
-
-
-class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
-    """`with Run(...) as run:` around the loop, which calls run.log_update() every update and stops on stop_requested;
-    leaving the block saves the last checkpoint and summary.json, whatever happened."""
-
-    def __init__(self, args, checkpoint, run_name: str, description: dict, total_updates: int):
-        # description: the summary's fields that name the run (env_id, num_tasks, the task length)
-        self.args, self.description, self.total_updates, self.state, self.wandb = args, description, total_updates, None, None
-        fresh = {"updates": 0, "global_step": 0, "cumulative_reward": 0.0, "last_return": 0.0, "last_scale": None}
-        tasks = {"task_return_sum": [0.0] * description["num_tasks"], "task_return_count": [0] * description["num_tasks"]}
-        self.stats = checkpoint["stats"] if checkpoint else {**fresh, **tasks, "wall_time_s": 0.0}
-        self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
-        describe = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40"]
-        git = shutil.which("git") and subprocess.run(describe + ["--exclude=*"], capture_output=True, text=True).stdout.strip()
-        installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in importlib.metadata.distributions()}
-        self.code = {
-            "commit": git.removesuffix("-dirty") if git else None,
-            "clean": not git.endswith("-dirty") if git else None,
-            "python": sys.version.split()[0],
-            "packages": {name: installed.get(name) for name in PACKAGES},
-        }
-        try:
-            os.makedirs(args.run_dir or "runs", exist_ok=True)
-            if args.run_dir is None:  # a dir of its own, even for two identical commands in one second
-                args.run_dir = tempfile.mkdtemp(prefix=run_name + "-", dir="runs")
-            self.dir, self.path = args.run_dir, {name: os.path.join(args.run_dir, name) for name in RUN_FILES}
-            self.lock = os.open(self.dir, os.O_RDONLY)  # held until this process ends, however it ends
-            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            if not args.resume and any(os.path.exists(path) for path in self.path.values()):
-                refuse(f"{self.dir} already holds a run; continue it with --resume {self.dir} or pick another --run-dir")
-            if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
-                import wandb  # a failed start (no login: W&B's own error) leaves no run behind
-
-                self.wandb = wandb.init(
-                    project=args.wandb_project_name,
-                    entity=args.wandb_entity,
-                    dir=self.dir,
-                    name=os.path.basename(os.path.normpath(self.dir)),
-                    config=dataclasses.asdict(args),
-                    resume="allow",
-                    id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id),
-                )
-                self.wandb_run_id = self.wandb.id
-            with open(self.path["metrics.jsonl"], "ab") as f:
-                f.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
-            self.save(checkpoint=False, completed=False)
-        except BlockingIOError:  # the lock: another process runs in this dir
-            refuse(f"{args.run_dir} is in use by another process")
-        except OSError as error:  # a read-only or full disk, a path through a file
-            refuse(f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
-        if args.resume and checkpoint:
-            print(f"notice: resuming {self.dir} after update {self.checkpointed}", file=sys.stderr)
-        elif args.resume:
-            print(f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
-        self.next_update, self.exit_code, self.stop_requested = self.stats["updates"] + 1, 0, 0
-        print(f"{SCRIPT}: updates {self.next_update}-{total_updates}, outputs in {self.dir}", flush=True)
-        self.started, self.wall_time_before, self.clock, self.last_print = time.time(), self.stats["wall_time_s"], None, 0
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, self.request_stop)
-
-    def request_stop(self, signum, frame):
-        if self.stop_requested:  # a second signal stops at once
-            raise KeyboardInterrupt
-        self.stop_requested = signum
-        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)", file=sys.stderr)
-
-    def restore_rng(self, checkpoint: dict) -> None:  # torch's generators: the scripts draw from no other global one
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"] or [])  # none saved by a run that never used CUDA
-
-    def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
-        """A metrics row (episode_return: the mean over the episodes that ended in the rollout); a checkpoint when due."""
-        stats, now, self.state = json.loads(json.dumps(self.stats)), time.time(), state  # self.stats once the row is written
-        stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
-        if episode_returns:  # else the last return counts again in cumulative_reward (the paper's metric)
-            stats["last_return"] = sum(episode_returns) / len(episode_returns)
-            stats["task_return_sum"][task] += stats["last_return"]
-            stats["task_return_count"][task] += 1
-        stats["cumulative_reward"] += stats["last_return"]
-        stats["wall_time_s"] = self.wall_time_before + now - self.started
-        self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
-        sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
-        row = {
-            "update": stats["updates"],
-            "global_step": stats["global_step"],
-            "task": task,
-            "episode_return": stats["last_return"] if episode_returns else None,
-            "episodes": len(episode_returns),
-            "scale": scale,
-            "sps": sps,
-            **fields,
-        }
-        self.write("metrics.jsonl", (strict_json(row) + "\n").encode())
-        self.stats = stats  # once the row is written: the summary counts the rows written
-        if self.wandb is not None:
-            self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
-        if now - self.last_print >= 10 or stats["updates"] == self.total_updates:
-            print(
-                f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
-                f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
-                f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}",
-                flush=True,
-            )
-            self.last_print = now
-        every = self.args.checkpoint_every  # periodic checkpoints; leaving the block saves the last one
-        if every and stats["updates"] % every == 0 and stats["updates"] < self.total_updates and not self.stop_requested:
-            self.save(checkpoint=True, completed=False)
-
-    def save(self, checkpoint: bool, completed: bool) -> None:
-        """summary.json (strict JSON), then a checkpoint if asked: a checkpoint that does not fit leaves the last one."""
-        stats, buffer = self.stats, io.BytesIO()
-        task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
-        summary = {
-            "script": SCRIPT,
-            **self.description,
-            "optimizer": self.args.optimizer,
-            "seed": self.args.seed,
-            "updates": stats["updates"],
-            "total_timesteps": stats["global_step"],
-            "completed": completed,
-            "cumulative_reward": stats["cumulative_reward"],
-            "task_mean_return": task_means,
-            "final_scale": stats["last_scale"],
-            "wall_time_s": stats["wall_time_s"],
-            "sps": int(stats["global_step"] / max(stats["wall_time_s"], 1e-9)),
-            "code": self.code,
-            "args": dataclasses.asdict(self.args),
-        }
-        self.write("summary.json", strict_json(summary, indent=2).encode())
-        if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
-            cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
-            torch.save(
-                {
-                    **self.state(),
-                    "script": SCRIPT,
-                    "format": CHECKPOINT_FORMAT,
-                    "update": stats["updates"],
-                    "stats": stats,
-                    "args": dataclasses.asdict(self.args),
-                    "wandb_run_id": self.wandb_run_id,
-                    "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"]),
-                    "rng": {"torch": torch.get_rng_state(), "cuda": cuda},
-                },
-                buffer,
-            )
-            self.write("checkpoint.pt", buffer.getvalue())
-            self.checkpointed = stats["updates"]
-
-    def write(self, name: str, data: bytes) -> None:
-        """A run file written whole (metrics.jsonl: appended to; the others: via a .tmp), or left as it was and an OSError."""
-        path, size = (
-            (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
-        )
-        try:
-            with open(path, "ab" if size else "wb") as f:  # "wb": a .tmp file, or an empty metrics.jsonl
-                f.write(data)
-            os.replace(path, self.path[name])
-        except BaseException as error:  # a full disk, a file made read-only, a second Ctrl-C
-            with contextlib.suppress(OSError):
-                os.truncate(path, size) if path == self.path[name] else os.remove(path)
-            raise OSError(error.errno, error.strerror, self.path[name]) if isinstance(error, OSError) else error
-
-    def __exit__(self, error_type, error, traceback):
-        """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
-        completed = error_type is None and self.stats["updates"] == self.total_updates
-        checkpoint = error_type is None and self.state is not None and (self.args.checkpoint_every or not completed)
-        try:
-            self.save(checkpoint, completed)
-        except OSError as save_error:  # the summary is written first: it fits a disk that the checkpoint fills
-            completed, error_type, error = False, error_type or OSError, error or save_error
-        if self.wandb is not None:
-            self.wandb.finish(exit_code=0 if error_type is None else 1)
-        if completed:
-            print(f"done: cumulative_reward {self.stats['cumulative_reward']:.1f}, outputs in {self.dir}")
-            return True
-        if error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
-            return False  # a crash keeps its traceback
-        stopped = error_type in (None, KeyboardInterrupt)  # by a signal: exit 128 + its number (130 Ctrl-C, 143 TERM)
-        self.exit_code = (
-            128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
-        )
-        what = f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}"
-        if error_type is None:
-            what = f"interrupted after update {self.stats['updates']}"
-        saved = f"the checkpoint of update {self.checkpointed}" if self.checkpointed else "no checkpoint yet"
-        print(
-            f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume {self.dir}",
-            file=sys.stderr,
-        )
-        return True
-
-
-# End of the run bookkeeping. =====================================================================
-
-
-if __name__ == "__main__":
-    args, checkpoint = parse_cli()
+def main():
+    args, checkpoint = parse_cli(Args, validate_args, memory_needs)
     batch_size = args.num_envs * args.num_steps
     minibatch_size, updates_per_task = batch_size // args.num_minibatches, args.steps_per_task // batch_size
     total_updates = updates_per_task * args.num_tasks
@@ -797,3 +524,265 @@ if __name__ == "__main__":
         if envs is not None:
             close_env(envs)
     sys.exit(run.exit_code)
+
+
+# ==================================================================================================
+# Run bookkeeping: run dir, metrics, checkpoint, resume, signals, summary, W&B. Byte-identical in the four
+# lifelong scripts (tests/test_bookkeeping.py checks it), it knows its script only by what parse_cli and
+# Run are given. A fork edits the algorithm above, not this.
+# ==================================================================================================
+import contextlib
+import fcntl
+import importlib.metadata
+import io
+import json
+import shutil
+import subprocess
+import tempfile
+
+import tyro
+
+SCRIPT = os.path.basename(__file__)
+CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other formats are refused
+RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
+SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
+PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "minatar", "mechanic-pytorch", "trac-optimizer", "tyro")
+
+
+def strict_json(value, **dumps_args) -> str:
+    """JSON that every parser reads: NaN and inf become null (json.dumps writes them as bare words); the rest unchanged."""
+    return json.dumps(json.loads(json.dumps(value), parse_constant=lambda _: None), **dumps_args)
+
+
+def refuse(message: str) -> None:
+    """Stop before any work starts: one line on stderr, exit code 2."""
+    sys.exit(print(f"error: {message}", file=sys.stderr) or 2)
+
+
+def parse_cli(Args, validate_args, memory_needs):
+    """(args, checkpoint): the command line's flags (the script's Args, checked by its validate_args, which raises
+    ValueError, and memory_needs), or with --resume the run's own; refused in one line if unusable."""
+    args, checkpoint = tyro.cli(Args), None
+    if args.resume is not None:
+        run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
+        if args.run_dir is not None and os.path.realpath(args.run_dir) != os.path.realpath(run_dir):
+            refuse(f"--run-dir {args.run_dir} cannot be given beside --resume {run_dir}: a run continues in its own dir")
+        if os.path.exists(path):
+            try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
+                checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+                found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
+            except Exception as error:
+                checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
+            if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
+                refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
+        try:  # without a checkpoint (killed before the first, or kept without), a run is in its summary's flags
+            summary = json.load(open(os.path.join(run_dir, "summary.json")))
+            saved, completed = checkpoint["args"] if checkpoint else summary["args"], summary.get("completed") is True
+            default = Args(**{**saved, "resume": run_dir, "run_dir": run_dir})  # TypeError: another script's flags
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            refuse(f"--resume {run_dir}: no run of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
+        args = tyro.cli(Args, default=default)  # the command line's flags over the run's
+        for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
+            if getattr(args, name) != saved[name]:
+                refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; see --help)")
+        metrics = os.path.join(run_dir, "metrics.jsonl")  # cut to the checkpoint's rows when the run starts
+        if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
+            refuse(
+                f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
+                "were lost; start it over in a new --run-dir"
+            )
+        if completed:  # never started over, nor touched: one line, exit code 0
+            sys.exit(print(f"{run_dir} holds a completed run ({summary.get('updates')} updates): nothing to resume"))
+    for name, value in dataclasses.asdict(args).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
+    if not 0 <= args.seed < 2**32:
+        refuse(f"--seed must be in [0, 2**32), got {args.seed}")
+    try:
+        validate_args(args)
+        needs, memory = memory_needs(args), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except ValueError as error:  # the script's own reason, in one line
+        refuse(str(error))
+    if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
+        memory = min(memory, torch.cuda.mem_get_info()[1])
+    if sum(needs.values()) > memory:
+        refuse(
+            f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
+            f"machine has {memory / 2**30:.1f} GiB"
+        )
+    return args, checkpoint
+
+
+class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
+    """`with Run(...) as run:` around the loop, which calls run.log_update() every update and stops on stop_requested;
+    leaving the block saves the last checkpoint and summary.json, whatever happened."""
+
+    def __init__(self, args, checkpoint, run_name: str, description: dict, total_updates: int):
+        # description: the summary's fields that name the run (env_id, num_tasks, the task length)
+        self.args, self.description, self.total_updates, self.state, self.wandb = args, description, total_updates, None, None
+        fresh = {"updates": 0, "global_step": 0, "cumulative_reward": 0.0, "last_return": 0.0, "last_scale": None}
+        tasks = {"task_return_sum": [0.0] * description["num_tasks"], "task_return_count": [0] * description["num_tasks"]}
+        self.stats = checkpoint["stats"] if checkpoint else {**fresh, **tasks, "wall_time_s": 0.0}
+        self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
+        describe = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40"]
+        git = shutil.which("git") and subprocess.run(describe + ["--exclude=*"], capture_output=True, text=True).stdout.strip()
+        installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in importlib.metadata.distributions()}
+        clean = not git.endswith("-dirty") if git else None
+        self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": clean, "python": sys.version.split()[0]}
+        self.code["packages"] = {name: installed.get(name) for name in PACKAGES}
+        try:
+            os.makedirs(args.run_dir or "runs", exist_ok=True)
+            if args.run_dir is None:  # a dir of its own, even for two identical commands in one second
+                args.run_dir = tempfile.mkdtemp(prefix=run_name + "-", dir="runs")
+            self.dir, self.path = args.run_dir, {name: os.path.join(args.run_dir, name) for name in RUN_FILES}
+            self.lock = os.open(self.dir, os.O_RDONLY)  # held until this process ends, however it ends
+            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if not args.resume and any(os.path.exists(path) for path in self.path.values()):
+                refuse(f"{self.dir} already holds a run; continue it with --resume {self.dir} or pick another --run-dir")
+            if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
+                import wandb  # a failed start (no login: W&B's own error) leaves no run behind
+
+                self.wandb = wandb.init(
+                    project=args.wandb_project_name,
+                    entity=args.wandb_entity,
+                    dir=self.dir,
+                    name=os.path.basename(os.path.normpath(self.dir)),
+                    config=dataclasses.asdict(args),
+                    resume="allow",
+                    id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id),
+                )
+                self.wandb_run_id = self.wandb.id
+            with open(self.path["metrics.jsonl"], "ab") as f:
+                f.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
+            self.save(checkpoint=False, completed=False)
+        except BlockingIOError:  # the lock: another process runs in this dir
+            refuse(f"{args.run_dir} is in use by another process")
+        except OSError as error:  # a read-only or full disk, a path through a file
+            refuse(f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
+        if args.resume and checkpoint:
+            print(f"notice: resuming {self.dir} after update {self.checkpointed}", file=sys.stderr)
+        elif args.resume:
+            print(f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
+        self.next_update, self.exit_code, self.stop_requested = self.stats["updates"] + 1, 0, 0
+        print(f"{SCRIPT}: updates {self.next_update}-{total_updates}, outputs in {self.dir}", flush=True)
+        self.started, self.wall_time_before, self.clock, self.last_print = time.time(), self.stats["wall_time_s"], None, 0
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self.request_stop)
+
+    def request_stop(self, signum, frame):
+        if self.stop_requested:  # a second signal stops at once
+            raise KeyboardInterrupt
+        self.stop_requested = signum
+        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)", file=sys.stderr)
+
+    def restore_rng(self, checkpoint: dict) -> None:  # torch's generators: the scripts draw from no other global one
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"] or [])  # none saved by a run that never used CUDA
+
+    def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
+        """A metrics row (episode_return: the mean over the episodes that ended in the rollout); a checkpoint when due."""
+        stats, now, self.state = json.loads(json.dumps(self.stats)), time.time(), state  # self.stats once the row is written
+        stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
+        if episode_returns:  # else the last return counts again in cumulative_reward (the paper's metric)
+            stats["last_return"] = sum(episode_returns) / len(episode_returns)
+            stats["task_return_sum"][task] += stats["last_return"]
+            stats["task_return_count"][task] += 1
+        stats["cumulative_reward"] += stats["last_return"]
+        stats["wall_time_s"] = self.wall_time_before + now - self.started
+        self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
+        sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
+        row = {
+            "update": stats["updates"],
+            "global_step": stats["global_step"],
+            "task": task,
+            "episode_return": stats["last_return"] if episode_returns else None,
+            "episodes": len(episode_returns),
+            "scale": scale,
+            "sps": sps,
+            **fields,
+        }
+        self.write("metrics.jsonl", (strict_json(row) + "\n").encode())
+        self.stats = stats  # once the row is written: the summary counts the rows written
+        if self.wandb is not None:
+            self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
+        if now - self.last_print >= 10 or stats["updates"] == self.total_updates:
+            print(
+                f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
+                f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
+                f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}",
+                flush=True,
+            )
+            self.last_print = now
+        every = self.args.checkpoint_every  # periodic checkpoints; leaving the block saves the last one
+        if every and stats["updates"] % every == 0 and stats["updates"] < self.total_updates and not self.stop_requested:
+            self.save(checkpoint=True, completed=False)
+
+    def save(self, checkpoint: bool, completed: bool) -> None:
+        """summary.json (strict JSON), then a checkpoint if asked: a checkpoint that does not fit leaves the last one."""
+        stats, buffer = self.stats, io.BytesIO()
+        task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
+        sps = int(stats["global_step"] / max(stats["wall_time_s"], 1e-9))
+        summary = {"script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed}
+        summary |= {"updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed}
+        summary |= {"cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means}
+        summary |= {"final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"], "sps": sps}
+        summary |= {"code": self.code, "args": dataclasses.asdict(self.args)}
+        self.write("summary.json", strict_json(summary, indent=2).encode())
+        if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
+            cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
+            rng = {"torch": torch.get_rng_state(), "cuda": cuda}
+            saved = {**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"], "stats": stats}
+            saved |= {"args": dataclasses.asdict(self.args), "wandb_run_id": self.wandb_run_id, "rng": rng}
+            saved["metrics_bytes"] = os.path.getsize(self.path["metrics.jsonl"])
+            torch.save(saved, buffer)
+            self.write("checkpoint.pt", buffer.getvalue())
+            self.checkpointed = stats["updates"]
+
+    def write(self, name: str, data: bytes) -> None:
+        """A run file written whole (metrics.jsonl: appended to; the others: via a .tmp), or left as it was and an OSError."""
+        path, size = (
+            (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        )
+        try:
+            with open(path, "ab" if size else "wb") as f:  # "wb": a .tmp file, or an empty metrics.jsonl
+                f.write(data)
+            os.replace(path, self.path[name])
+        except BaseException as error:  # a full disk, a file made read-only, a second Ctrl-C
+            with contextlib.suppress(OSError):
+                os.truncate(path, size) if path == self.path[name] else os.remove(path)
+            raise OSError(error.errno, error.strerror, self.path[name]) if isinstance(error, OSError) else error
+
+    def __exit__(self, error_type, error, traceback):
+        """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
+        completed = error_type is None and self.stats["updates"] == self.total_updates
+        checkpoint = error_type is None and self.state is not None and (self.args.checkpoint_every or not completed)
+        try:
+            self.save(checkpoint, completed)
+        except OSError as save_error:  # the summary is written first: it fits a disk that the checkpoint fills
+            completed, error_type, error = False, error_type or OSError, error or save_error
+        if self.wandb is not None:
+            self.wandb.finish(exit_code=0 if error_type is None else 1)
+        if completed:
+            print(f"done: cumulative_reward {self.stats['cumulative_reward']:.1f}, outputs in {self.dir}")
+            return True
+        if error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
+            return False  # a crash keeps its traceback
+        stopped = error_type in (None, KeyboardInterrupt)  # by a signal: exit 128 + its number (130 Ctrl-C, 143 TERM)
+        self.exit_code = (
+            128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
+        )
+        what = f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}"
+        if error_type is None:
+            what = f"interrupted after update {self.stats['updates']}"
+        saved = f"the checkpoint of update {self.checkpointed}" if self.checkpointed else "no checkpoint yet"
+        print(
+            f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume {self.dir}",
+            file=sys.stderr,
+        )
+        return True
+
+
+# End of the run bookkeeping. =====================================================================
+
+if __name__ == "__main__":
+    main()

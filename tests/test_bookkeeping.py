@@ -7,6 +7,8 @@ environment starts; resumes take the run's own flags; no run dir is ever shared 
 The refusal cases of one script run in parallel (most of their time is importing torch).
 """
 
+import ast
+import builtins
 import json
 import math
 import os
@@ -56,15 +58,51 @@ def completed_runs(tmp_path_factory):
     return {script: root / script for script in SCRIPTS}
 
 
-def test_the_bookkeeping_block_is_byte_identical_in_the_three_scripts():
+def test_the_bookkeeping_block_is_byte_identical_in_every_script():
     blocks = []
     for script in SCRIPTS:
         with open(os.path.join(REPO, script)) as f:
             source = f.read()
         assert source.count(BLOCK_START) == 1 and source.count(BLOCK_END) == 1, script
         blocks.append(source[source.index(BLOCK_START) : source.index(BLOCK_END)])
-    assert blocks[0] == blocks[1] == blocks[2]
+    assert all(block == blocks[0] for block in blocks)
     assert 200 < len(blocks[0].splitlines()) <= 262  # the whole block (as ruff formats it), not a stub; and short
+
+
+def test_each_script_reads_top_down_the_algorithm_before_the_bookkeeping():
+    # Args, the agent, the optimizer and main() first, the loop starting by line 420; then the block, which reads no name
+    # of its script but the modules every script imports: it is handed Args, validate_args and memory_needs.
+    shared_modules = {"dataclasses", "math", "os", "signal", "sys", "time", "torch", "__file__"}
+    for script in SCRIPTS:
+        with open(os.path.join(REPO, script)) as f:
+            source = f.read()
+        lines = source.splitlines()
+        starts = (
+            "class Args:",
+            "class Agent(",
+            "def make_optimizer(",
+            "def main():",
+            BLOCK_START,
+            'if __name__ == "__main__":',
+        )
+        at = [next(i for i, line in enumerate(lines, 1) if line.startswith(start)) for start in starts]
+        assert at == sorted(at) and at[3] <= 420, (script, at)
+        assert lines[-2:] == ['if __name__ == "__main__":', "    main()"], script
+        block = [node for node in ast.parse(source).body if at[4] <= node.lineno < at[5]]
+        nodes = [node for statement in block for node in ast.walk(statement)]
+        bound = {node.id for node in nodes if isinstance(node, ast.Name) and not isinstance(node.ctx, ast.Load)}
+        bound |= {node.arg for node in nodes if isinstance(node, ast.arg)}
+        bound |= {node.name for node in nodes if isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.ExceptHandler))}
+        bound |= {
+            (alias.asname or alias.name).split(".")[0]
+            for node in nodes
+            if isinstance(node, ast.Import)
+            for alias in node.names
+        }
+        read = {node.id for node in nodes if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Load)}
+        assert read - bound - set(dir(builtins)) <= shared_modules, script
+        parse_cli = next(node for node in block if isinstance(node, ast.FunctionDef) and node.name == "parse_cli")
+        assert [arg.arg for arg in parse_cli.args.args] == ["Args", "validate_args", "memory_needs"]
 
 
 def test_the_shared_args_have_one_order_and_one_docstring():
@@ -106,7 +144,7 @@ def test_the_shared_args_have_one_order_and_one_docstring():
     orders = [[name for name, _ in fields(script) if name in shared] for script in SCRIPTS]
     assert orders[0] == orders[1] == orders[2] and len(orders[0]) == len(shared)
     for name in shared:
-        if name not in ("optimizer", "learning_rate", "trac_betas", "trac_eps", "num_envs", "num_steps"):
+        if name not in ("optimizer", "learning_rate", "adam_eps", "trac_betas", "trac_eps", "num_envs", "num_steps"):
             # control's episode mode, frozen policy, Mechanic and the authors' TRAC say more
             assert docs[0][name] == docs[1][name] == docs[2][name], name
     assert docs[1]["num_steps"] == docs[2]["num_steps"].replace("2000", "1000")

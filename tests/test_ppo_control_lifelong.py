@@ -228,12 +228,11 @@ def test_cartpole_trac_warmstart_gravity_shift(tmp_path):
         (dict(reset_on_shift=True, plasticity_injection=True), "pick one"),
     ],
 )
-def test_validate_args_rejects(args, message, capsys):
-    with pytest.raises(SystemExit) as error:
+def test_validate_args_rejects(args, message):
+    # A ValueError with a one-line reason, which parse_cli prints as the refusal (test_bad_flags_fail_fast_with_one_line)
+    with pytest.raises(ValueError) as error:
         script.validate_args(script.Args(**args))
-    assert error.value.code == 2
-    stderr = capsys.readouterr().err
-    assert stderr.startswith("error: ") and message in stderr and stderr.count("\n") == 1
+    assert message in str(error.value) and "\n" not in str(error.value)
 
 
 def test_bad_flags_fail_fast_with_one_line(tmp_path):
