@@ -1,3 +1,41 @@
+# trac.py: TRAC, from the reference implementation of "Fast TRAC" for lifelong RL. Copy this file freely;
+# keep these lines (the license and the citation) with it.
+#
+# SPDX-License-Identifier: MIT
+#
+# MIT License
+#
+# Copyright (c) 2026 the TRAC lifelong RL authors
+#
+# Permission is hereby granted, free of charge, to any person obtaining a copy
+# of this software and associated documentation files (the "Software"), to deal
+# in the Software without restriction, including without limitation the rights
+# to use, copy, modify, merge, publish, distribute, sublicense, and/or sell
+# copies of the Software, and to permit persons to whom the Software is
+# furnished to do so, subject to the following conditions:
+#
+# The above copyright notice and this permission notice shall be included in all
+# copies or substantial portions of the Software.
+#
+# THE SOFTWARE IS PROVIDED "AS IS", WITHOUT WARRANTY OF ANY KIND, EXPRESS OR
+# IMPLIED, INCLUDING BUT NOT LIMITED TO THE WARRANTIES OF MERCHANTABILITY,
+# FITNESS FOR A PARTICULAR PURPOSE AND NONINFRINGEMENT. IN NO EVENT SHALL THE
+# AUTHORS OR COPYRIGHT HOLDERS BE LIABLE FOR ANY CLAIM, DAMAGES OR OTHER
+# LIABILITY, WHETHER IN AN ACTION OF CONTRACT, TORT OR OTHERWISE, ARISING FROM,
+# OUT OF OR IN CONNECTION WITH THE SOFTWARE OR THE USE OR OTHER DEALINGS IN THE
+# SOFTWARE.
+#
+# If you use TRAC, please cite the paper:
+#
+#   @inproceedings{muppidi2024fasttrac,
+#     title     = {Fast {TRAC}: A Parameter-Free Optimizer for Lifelong Reinforcement Learning},
+#     author    = {Muppidi, Aneesh and Zhang, Zhiyu and Yang, Heng},
+#     booktitle = {Advances in Neural Information Processing Systems},
+#     volume    = {37},
+#     year      = {2024},
+#     url       = {https://openreview.net/forum?id=QEaHE4TUgc}
+#   }
+
 """TRAC: a parameter-free meta-optimizer for lifelong learning (Muppidi, Zhang, Yang; NeurIPS 2024).
 
     from trac import TRAC
