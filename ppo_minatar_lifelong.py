@@ -1,0 +1,823 @@
+"""Lifelong PPO on MinAtar: each task is another game, the TRAC paper's Atari protocol in miniature.
+
+MinAtar (Young and Tian, 2019) plays Asterix, Breakout, Freeway, Seaquest and SpaceInvaders on 10x10 frames of
+binary object channels, six actions in every game, with sticky actions and a difficulty that ramps up. Task k plays
+game k of --games (cycling), and every game draws into the same input slots (--channel-layout), so one network plays
+them all, as one network plays every game of the paper's Atari sequences. PPO is the vision scripts' (the paper's
+Atari settings), raw rewards included: a new game shifts their scale too. A resume is bit for bit: the checkpoint
+holds the games' own state.
+
+    python ppo_minatar_lifelong.py --optimizer trac
+    python ppo_minatar_lifelong.py --resume runs/<run name>      # continue after Ctrl-C or a crash
+
+MinAtar is GPL-3.0 software, installed from the package registry (requirements.txt) and imported, never copied here.
+"""
+
+import dataclasses
+import math
+import os
+import signal
+import sys
+import time
+from typing import Literal, Optional
+
+# Ctrl-C before the run's own handlers are in place (importing, parsing, starting W&B): one line and exit code 130
+signal.signal(signal.SIGINT, lambda signum, frame: sys.exit(print("\ninterrupted while starting", file=sys.stderr) or 130))
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from trac import TRAC
+
+# MinAtar's games (its module names) and their object channels, in MinAtar's order: the layouts below depend on it.
+GAME_CHANNELS = {"asterix": 4, "breakout": 4, "freeway": 7, "seaquest": 10, "space_invaders": 6}
+GAME_NAMES = {"asterix": "Asterix", "breakout": "Breakout", "freeway": "Freeway", "seaquest": "Seaquest",
+              "space_invaders": "SpaceInvaders"}  # fmt: skip
+FRAME_SIZE, NUM_ACTIONS = 10, 6  # every game: 10x10 frames and MinAtar's full set of six actions
+
+
+@dataclasses.dataclass
+class Args:
+    # Experiment
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (part of the default run dir)"""
+    seed: int = 1
+    """seed of the experiment: networks, sampling, environments and the task schedule"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """use CUDA when present (falls back to CPU with a notice)"""
+    track: bool = False
+    """log every update to Weights & Biases too (the run dir's files are always written)"""
+    wandb_project_name: str = "trac-lifelong"
+    """the Weights & Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights & Biases entity (team)"""
+
+    # Lifelong schedule
+    games: str = "Asterix,Breakout,Freeway,Seaquest,SpaceInvaders"
+    """the games in order (MinAtar's five in its own order), comma-separated; task k plays game k, cycling"""
+    num_tasks: int = 10
+    """the number of tasks (pieces of the lifelong schedule); 10: each of the five games twice"""
+    steps_per_task: int = 1_000_000
+    """environment steps per task (all envs together); a remainder smaller than one batch is not played"""
+    channel_layout: Literal["shared", "disjoint"] = "shared"
+    """shared: a game's channel c goes to input slot c (10 slots; games overlap, as Atari games share RGB); disjoint:
+    each game has slots of its own (31)"""
+    sticky_action_prob: float = 0.1
+    """the chance that the previous action repeats instead of the chosen one (MinAtar's default)"""
+    difficulty_ramping: bool = True
+    """the games speed up as an episode goes on (MinAtar's default)"""
+    max_episode_steps: int = 10_000
+    """episodes are truncated after this many steps (a truncation counts as a termination); 0: never"""
+
+    # Optimizer
+    optimizer: Literal["adam", "trac"] = "trac"
+    """adam: Adam alone; trac: TRAC wrapping the same Adam"""
+    learning_rate: float = 1e-3
+    """Adam's learning rate, alone or inside TRAC (constant: a lifelong run has no end to anneal towards)"""
+    adam_eps: float = 1e-5
+    """the epsilon of Adam alone (and of the warm start's Adam)"""
+    trac_adam_eps: float = 1e-8
+    """the epsilon of the Adam inside TRAC (the official code: torch's default)"""
+    trac_betas: str = "0.9,0.99,0.999,0.9999,0.99999,0.999999"
+    """with trac: the tuners' discount factors, comma-separated, each in [0, 1)"""
+    trac_eps: float = 1e-8
+    """with trac: the tuners' eps (their output's scale and their denominator's guard)"""
+    warmstart_steps: int = 0
+    """with trac: plain Adam for this many env steps (rounded up to updates), then TRAC from the weights reached"""
+    warmstart_fresh_adam: bool = True
+    """at the end of a warm start, TRAC wraps a fresh Adam (the official code); off: the warm-started one"""
+
+    # Agent
+    network: Literal["minatar", "impala"] = "minatar"
+    """minatar: MinAtar's own (one 3x3 conv of 16 channels, 128 units); impala: the paper's IMPALA CNN"""
+
+    # PPO
+    num_envs: int = 8
+    """parallel environments"""
+    num_steps: int = 250
+    """steps per env per rollout; a batch is num_envs * num_steps steps (2000 in the paper)"""
+    num_minibatches: int = 8
+    """minibatches per epoch (batch 2000 / 8 = 250, the paper's minibatch)"""
+    update_epochs: int = 3
+    """epochs over each batch"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """lambda of generalized advantage estimation"""
+    clip_coef: float = 0.2
+    """PPO's ratio clip (also the value clip with --clip-vloss)"""
+    clip_vloss: bool = True
+    """use PPO's clipped value loss"""
+    norm_adv: bool = True
+    """normalize advantages over each update's batch"""
+    ent_coef: float = 0.01
+    """entropy bonus coefficient"""
+    vf_coef: float = 0.5
+    """value loss coefficient"""
+    max_grad_norm: float = 0.5
+    """global gradient norm clip; 0 disables clipping"""
+
+    # Run bookkeeping
+    run_dir: Optional[str] = None
+    """where metrics.jsonl, summary.json and checkpoint.pt go; default runs/<run name>"""
+    checkpoint_every: int = 100
+    """save a checkpoint (and summary.json) every N updates; 0: only when stopped early"""
+    resume: Optional[str] = None
+    """continue the run in this run dir with its own flags (only --cuda, --track, W&B names, --checkpoint-every may change)"""
+
+
+def parse_betas(text: str) -> tuple:
+    """--trac-betas "0.9,0.99" -> (0.9, 0.99); () when it is not a list of numbers."""
+    try:
+        return tuple(float(beta) for beta in text.split(","))
+    except ValueError:
+        return ()
+
+
+def resolve_games(spec: str) -> tuple:
+    """--games as MinAtar's module names ("SpaceInvaders", "space_invaders" and "spaceinvaders" all name one game)."""
+    by_key = {game.replace("_", ""): game for game in GAME_CHANNELS}
+    names = [name.strip() for name in spec.split(",") if name.strip()]
+    if not names:
+        raise ValueError(f"--games {spec!r} names no game")
+    for name in names:
+        if name.replace("_", "").lower() not in by_key:
+            raise ValueError(f"unknown MinAtar game {name!r}; choose from {', '.join(GAME_NAMES.values())}")
+    return tuple(by_key[name.replace("_", "").lower()] for name in names)
+
+
+def channel_slots(game: str, layout: str) -> list:
+    """The input slots of a game's channels: shared, its channel c in slot c; disjoint, after the games before it."""
+    offset = 0 if layout == "shared" else sum(list(GAME_CHANNELS.values())[: list(GAME_CHANNELS).index(game)])
+    return list(range(offset, offset + GAME_CHANNELS[game]))
+
+
+def input_channels(layout: str) -> int:
+    return max(GAME_CHANNELS.values()) if layout == "shared" else sum(GAME_CHANNELS.values())
+
+
+def validate_args(args: Args) -> None:
+    """A ValueError, its message one line, for flags that cannot make a run (parse_cli refuses them with it)."""
+    resolve_games(args.games)
+    for rule, holds, names in (  # before the checks below, which divide by some of these
+        (
+            "positive",
+            lambda value: value > 0,
+            (
+                "num_tasks",
+                "steps_per_task",
+                "num_envs",
+                "num_steps",
+                "num_minibatches",
+                "update_epochs",
+                "adam_eps",
+                "trac_adam_eps",
+                "trac_eps",
+                "clip_coef",
+            ),
+        ),
+        (
+            ">= 0",
+            lambda value: value >= 0,
+            (
+                "learning_rate",
+                "max_episode_steps",
+                "warmstart_steps",
+                "checkpoint_every",
+                "ent_coef",
+                "vf_coef",
+                "max_grad_norm",
+            ),
+        ),
+        ("in [0, 1]", lambda value: 0 <= value <= 1, ("gamma", "gae_lambda", "sticky_action_prob")),
+    ):
+        for name in names:
+            if not holds(getattr(args, name)):
+                raise ValueError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches != 0:
+        raise ValueError(
+            f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) "
+            f"is not divisible by --num-minibatches {args.num_minibatches}"
+        )
+    if args.steps_per_task < batch_size:
+        raise ValueError(f"--steps-per-task {args.steps_per_task} is smaller than one batch ({batch_size} steps)")
+    if args.norm_adv and batch_size < 2:  # the std of one advantage is NaN: every update would be NaN
+        raise ValueError(
+            f"batch {batch_size} (--num-envs {args.num_envs} x --num-steps {args.num_steps}) is too small to "
+            "normalize advantages over: at least 2 steps, or --no-norm-adv"
+        )
+    if args.learning_rate == 0 and args.optimizer != "adam":
+        raise ValueError(f"--learning-rate 0 (a frozen initial policy) needs --optimizer adam, got {args.optimizer}")
+    if args.warmstart_steps > 0 and args.optimizer != "trac":
+        raise ValueError("--warmstart-steps needs --optimizer trac (it is the Adam phase before TRAC)")
+    if not parse_betas(args.trac_betas) or not all(0 <= beta < 1 for beta in parse_betas(args.trac_betas)):
+        raise ValueError(f"--trac-betas must be comma-separated numbers in [0, 1), got {args.trac_betas!r}")
+    for name in ("trac_betas", "trac_eps"):
+        if getattr(args, name) != getattr(Args, name) and args.optimizer != "trac":
+            raise ValueError(f"--{name.replace('_', '-')} needs --optimizer trac, got {args.optimizer}")
+    if args.warmstart_steps >= args.num_tasks * (args.steps_per_task // batch_size) * batch_size:
+        raise ValueError(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
+
+
+def memory_needs(args: Args) -> dict:
+    """{the flags behind a size: about the bytes it needs}, for a refusal before a run that cannot fit."""
+    batch_size, frame = args.num_envs * args.num_steps, FRAME_SIZE * FRAME_SIZE * input_channels(args.channel_layout)
+    # A game holds a few KiB, the rollout uint8 frames, a minibatch's passes about 100 floats per input value.
+    return {
+        f"--num-envs {args.num_envs}": args.num_envs * 2**14,
+        f"--num-envs {args.num_envs} x --num-steps {args.num_steps}": batch_size * frame
+        + batch_size // args.num_minibatches * frame * 400,
+        f"--num-tasks {args.num_tasks}": args.num_tasks * 2**10,
+    }  # a task's counters: 1 KiB
+
+
+def make_envs(game: str, args: Args, task: int) -> list:
+    """num_envs copies of a game, each seeded by the run's seed, the task and its index: no generator to save."""
+    from minatar import Environment  # not at the top: it imports matplotlib and seaborn (2-4 s) for its display
+
+    envs = []
+    for i in range(args.num_envs):
+        env = Environment(game, sticky_action_prob=args.sticky_action_prob, difficulty_ramping=args.difficulty_ramping)
+        env.seed(int(np.random.SeedSequence([args.seed, task, i]).generate_state(1)[0]))
+        env.reset()
+        envs.append(env)
+    return envs
+
+
+def saved_game(env) -> dict:
+    """A game's whole state in types that torch.load(weights_only=True) reads: its attributes (arrays as tensors),
+    the sticky action and its generator. load_game puts it back."""
+
+    def plain(value):
+        if isinstance(value, np.ndarray):
+            return torch.from_numpy(value.copy())
+        if isinstance(value, np.generic):
+            return value.item()
+        if isinstance(value, (list, tuple)):
+            return [plain(item) for item in value]
+        if isinstance(value, dict):
+            return {key: plain(item) for key, item in value.items()}
+        return value
+
+    name, keys, position, has_gauss, cached_gaussian = env.random.get_state()
+    generator = {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "position": int(position)}
+    generator |= {"has_gauss": int(has_gauss), "cached_gaussian": float(cached_gaussian)}
+    fields = {key: plain(value) for key, value in vars(env.env).items() if key != "random"}
+    return {"fields": fields, "last_action": int(env.last_action), "generator": generator}
+
+
+def load_game(env, saved: dict) -> None:
+    def restored(value):
+        if isinstance(value, torch.Tensor):
+            return value.numpy().copy()
+        if isinstance(value, list):
+            return [restored(item) for item in value]
+        if isinstance(value, dict):
+            return {key: restored(item) for key, item in value.items()}
+        return value
+
+    generator = saved["generator"]
+    keys = generator["keys"].numpy().astype(np.uint32)
+    env.random.set_state(
+        (generator["name"], keys, generator["position"], generator["has_gauss"], generator["cached_gaussian"])
+    )
+    for key, value in saved["fields"].items():
+        setattr(env.env, key, restored(value))
+    env.last_action = saved["last_action"]
+
+
+def frames_of(envs: list, game: str, layout: str) -> torch.Tensor:
+    """The envs' frames, (env, height, width, slot) uint8, each game's channels in its slots (the rest zero)."""
+    frames = np.zeros((len(envs), FRAME_SIZE, FRAME_SIZE, input_channels(layout)), dtype=np.uint8)
+    frames[..., channel_slots(game, layout)] = np.stack([env.state() for env in envs])
+    return torch.from_numpy(frames)
+
+
+def init_layer(layer: nn.Module, gain: Optional[float] = None) -> nn.Module:
+    """Zero biases; Xavier-uniform weights (the IMPALA CNN), or orthogonal ones of this gain (the heads)."""
+    if gain is None:
+        nn.init.xavier_uniform_(layer.weight)
+    else:
+        nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class ResidualBlock(nn.Module):
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv0 = init_layer(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
+        self.conv1 = init_layer(nn.Conv2d(channels, channels, kernel_size=3, padding=1))
+
+    def forward(self, x):
+        return x + self.conv1(torch.relu(self.conv0(torch.relu(x))))
+
+
+class ConvSequence(nn.Module):
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.conv = init_layer(nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1))
+        self.pool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
+        self.res0, self.res1 = ResidualBlock(out_channels), ResidualBlock(out_channels)
+
+    def forward(self, x):
+        return self.res1(self.res0(self.pool(self.conv(x))))
+
+
+class Agent(nn.Module):
+    """A trunk, MinAtar's network or the IMPALA CNN, then Linear policy and value heads (orthogonal, gains 0.01 and 1)."""
+
+    def __init__(self, in_channels: int, network: str):
+        super().__init__()
+        if network == "minatar":  # as MinAtar's own examples: a 3x3 conv (no padding) of 16 channels, 128 units, torch's init
+            side, width = FRAME_SIZE - 2, 128
+            layers = [nn.Conv2d(in_channels, 16, kernel_size=3), nn.ReLU(), nn.Flatten(), nn.Linear(16 * side * side, width)]
+        else:  # the paper's IMPALA CNN (channels 16, 32, 32; Xavier init), its fully connected layer sized from the frame
+            side, channels, width, layers = FRAME_SIZE, in_channels, 256, []
+            for out_channels in (16, 32, 32):
+                layers.append(ConvSequence(channels, out_channels))
+                channels, side = out_channels, (side + 1) // 2  # the pool's padding keeps the edge rows: 10, 5, 3, 2
+            layers += [nn.ReLU(), nn.Flatten(), init_layer(nn.Linear(channels * side * side, width))]
+        self.network = nn.Sequential(*layers, nn.ReLU())
+        self.actor = init_layer(nn.Linear(width, NUM_ACTIONS), gain=0.01)
+        self.critic = init_layer(nn.Linear(width, 1), gain=1.0)
+
+    def features(self, frames):
+        return self.network(frames.permute(0, 3, 1, 2).float())
+
+    def get_value(self, frames):
+        return self.critic(self.features(frames)).squeeze(1)
+
+    def get_action_and_value(self, frames, action=None):
+        hidden = self.features(frames)
+        # Plain log-softmax instead of torch.distributions: the rollout calls this every step.
+        log_probs = torch.log_softmax(self.actor(hidden), dim=1)
+        if action is None:
+            if not torch.isfinite(log_probs).all():  # on CUDA, multinomial would die with a device-side assert
+                raise FloatingPointError("the policy's logits are not finite (the updates diverged)")
+            action = torch.multinomial(log_probs.exp(), 1).squeeze(1)
+        log_prob = log_probs.gather(1, action.unsqueeze(1)).squeeze(1)
+        entropy = -(log_probs.exp() * log_probs).sum(1)
+        return action, log_prob, entropy, self.critic(hidden).squeeze(1)
+
+
+def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
+    """Adam, or TRAC from the weights as they are around a fresh Adam (the official code); at the end of a warm start
+    with --no-warmstart-fresh-adam, TRAC around `warmed_up`, the Adam that warmed up."""
+    if use_trac and warmed_up is not None and not args.warmstart_fresh_adam:
+        base = warmed_up
+    else:
+        eps = args.trac_adam_eps if use_trac else args.adam_eps
+        base = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=eps)
+    return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps) if use_trac else base
+
+
+def main():
+    args, checkpoint = parse_cli(Args, validate_args, memory_needs)
+    games = resolve_games(args.games)
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size, updates_per_task = batch_size // args.num_minibatches, args.steps_per_task // batch_size
+    total_updates = updates_per_task * args.num_tasks
+    warmstart_updates = -(-args.warmstart_steps // batch_size)  # rounded up
+    frame_shape = (FRAME_SIZE, FRAME_SIZE, input_channels(args.channel_layout))
+
+    torch.manual_seed(args.seed)  # the one global generator the run draws from: envs and tasks have their own
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.cuda and not torch.cuda.is_available():
+        print("notice: CUDA not available, running on CPU", file=sys.stderr)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+
+    run_name = (
+        f"{'-'.join(GAME_NAMES[game] for game in games)}__{args.exp_name}__{args.optimizer}__{args.seed}__{int(time.time())}"
+    )
+    description = {
+        "env_id": [GAME_NAMES[game] for game in games],
+        "num_tasks": args.num_tasks,
+        "updates_per_task": updates_per_task,
+        "steps_per_task": args.steps_per_task,
+    }
+    with Run(args, checkpoint, run_name, description, total_updates) as run:
+        agent = Agent(frame_shape[2], args.network).to(device)
+        trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
+        if checkpoint is not None:
+            agent.load_state_dict(checkpoint["agent"])
+        optimizer = make_optimizer(agent, args, trac_active)
+        if checkpoint is not None:
+            optimizer.load_state_dict(checkpoint["optimizer"])
+            run.restore_rng(checkpoint)
+
+        # Rollout storage, allocated once; frames stay uint8 until the network converts them.
+        obs_buf = torch.zeros((args.num_steps, args.num_envs) + frame_shape, dtype=torch.uint8, device=device)
+        actions_buf = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
+        logprobs_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        rewards_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        dones_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        values_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+        advantages_buf = torch.zeros((args.num_steps, args.num_envs), device=device)
+
+        def checkpoint_state():  # the games' state too: a resume plays on bit for bit
+            return {
+                "agent": agent.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "trac_active": trac_active,
+                "games": [saved_game(env) for env in envs],
+                "episodes": {"returns": episode_returns.tolist(), "steps": episode_steps.tolist(), "done": next_done.tolist()},
+            }
+
+        envs, current_task = None, None
+        for update in range(run.next_update, total_updates + 1):
+            task = (update - 1) // updates_per_task
+            game = games[task % len(games)]
+            if task != current_task:
+                # A new game in fresh episodes (those cut by the switch are never counted), or the checkpoint's
+                envs = make_envs(game, args, task)
+                episode_returns, episode_steps = np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=np.int64)
+                next_done = torch.zeros(args.num_envs, device=device)
+                if checkpoint is not None and current_task is None and (update - 1) % updates_per_task:  # mid-task
+                    for env, saved in zip(envs, checkpoint["games"]):
+                        load_game(env, saved)
+                    episode_returns, episode_steps = map(
+                        np.array, (checkpoint["episodes"]["returns"], checkpoint["episodes"]["steps"])
+                    )
+                    next_done = torch.tensor(checkpoint["episodes"]["done"], device=device)
+                next_obs = frames_of(envs, game, args.channel_layout).to(device)
+                current_task = task
+            if not trac_active and args.optimizer == "trac" and update > warmstart_updates:
+                optimizer = make_optimizer(agent, args, True, warmed_up=optimizer)  # the weights reached: TRAC's reference
+                trac_active = True
+
+            # rollout
+            finished_returns, raw_reward_sum, env_time, rollout_start = [], 0.0, 0.0, time.perf_counter()
+            with torch.inference_mode():
+                for step in range(args.num_steps):
+                    obs_buf[step], dones_buf[step] = next_obs, next_done
+                    action, logprob, _, value = agent.get_action_and_value(next_obs)
+                    actions_buf[step], logprobs_buf[step], values_buf[step] = action, logprob, value
+                    actions = action.cpu().numpy()  # waits for the policy's forward pass
+                    env_start = time.perf_counter()
+                    reward, done = np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=bool)
+                    for i, env in enumerate(envs):
+                        reward[i], terminated = env.act(int(actions[i]))
+                        episode_steps[i] += 1
+                        done[i] = terminated or episode_steps[i] == args.max_episode_steps
+                        if done[i]:
+                            env.reset()
+                    frames = frames_of(envs, game, args.channel_layout)
+                    env_time += time.perf_counter() - env_start
+                    rewards_buf[step] = torch.as_tensor(reward, dtype=torch.float32, device=device)
+                    next_obs = frames.to(device)
+                    next_done = torch.as_tensor(done, dtype=torch.float32, device=device)
+                    raw_reward_sum += float(reward.sum())
+                    episode_returns += reward
+                    finished_returns += episode_returns[done].tolist()
+                    episode_returns[done], episode_steps[done] = 0.0, 0
+            rollout_time = time.perf_counter() - rollout_start
+
+            # bootstrap value (a truncation at max_episode_steps counts as a termination, as CleanRL's)
+            with torch.no_grad():
+                next_value = agent.get_value(next_obs)
+                last_gae = torch.zeros(args.num_envs, device=device)
+                for t in reversed(range(args.num_steps)):
+                    if t == args.num_steps - 1:
+                        next_nonterminal, bootstrap = 1.0 - next_done, next_value
+                    else:
+                        next_nonterminal, bootstrap = 1.0 - dones_buf[t + 1], values_buf[t + 1]
+                    delta = rewards_buf[t] + args.gamma * bootstrap * next_nonterminal - values_buf[t]
+                    last_gae = delta + args.gamma * args.gae_lambda * next_nonterminal * last_gae
+                    advantages_buf[t] = last_gae
+                returns = advantages_buf + values_buf
+            b_obs = obs_buf.reshape((-1,) + frame_shape)
+            b_actions, b_logprobs, b_values = actions_buf.reshape(-1), logprobs_buf.reshape(-1), values_buf.reshape(-1)
+            b_advantages, b_returns = advantages_buf.reshape(-1), returns.reshape(-1)
+            if args.norm_adv:  # once over the whole batch, as the official code
+                b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
+
+            # optimize
+            update_start, clips_before = time.perf_counter(), optimizer.clipped_steps if trac_active else None
+            logged_sums = 0  # of `logged`, what metrics.jsonl and W&B get (update means); read once per update
+            for epoch in range(args.update_epochs):
+                permutation = torch.randperm(batch_size, device=device)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = permutation[start : start + minibatch_size]
+                    _, new_logprob, entropy, new_value = agent.get_action_and_value(b_obs[mb], b_actions[mb])
+                    log_ratio = new_logprob - b_logprobs[mb]
+                    ratio = log_ratio.exp()
+                    with torch.no_grad():
+                        approx_kl = ((ratio - 1) - log_ratio).mean()
+                        clipfrac = ((ratio - 1.0).abs() > args.clip_coef).float().mean()
+                    mb_advantages = b_advantages[mb]
+                    pg_loss = torch.max(
+                        -mb_advantages * ratio,
+                        -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef),
+                    ).mean()
+                    if args.clip_vloss:
+                        v_clipped = b_values[mb] + torch.clamp(new_value - b_values[mb], -args.clip_coef, args.clip_coef)
+                        v_loss = 0.5 * torch.max((new_value - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
+                    else:
+                        v_loss = 0.5 * ((new_value - b_returns[mb]) ** 2).mean()
+                    entropy_loss = entropy.mean()
+                    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+
+                    optimizer.zero_grad()
+                    loss.backward()
+                    if args.max_grad_norm > 0:
+                        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                    logged = {
+                        "policy_loss": pg_loss,
+                        "value_loss": v_loss,
+                        "entropy": entropy_loss,
+                        "approx_kl": approx_kl,
+                        "clipfrac": clipfrac,
+                    }  # add an entry here to log another
+                    logged_sums = logged_sums + torch.stack(list(logged.values())).detach()  # no host sync
+            num_minibatches = args.update_epochs * args.num_minibatches
+            logged_means = dict(zip(logged, (logged_sums / num_minibatches).tolist()))  # waits for the update
+            update_time = time.perf_counter() - update_start
+            if not all(param.isfinite().all() for param in agent.parameters()):  # before a checkpoint keeps them
+                raise FloatingPointError("the weights are not finite (the updates diverged)")
+
+            # log: one metrics.jsonl row (add a field here to log it)
+            fields = {
+                "game": GAME_NAMES[game],
+                **logged_means,
+                "learning_rate": optimizer.param_groups[0]["lr"],
+                "raw_reward_mean": raw_reward_sum / batch_size,
+                "nonfinite_steps": optimizer.nonfinite_steps if trac_active else None,
+                "scale_clips": optimizer.clipped_steps - clips_before if trac_active else None,
+                "env_time_s": env_time,
+                "inference_time_s": rollout_time - env_time,
+                "update_time_s": update_time,
+                "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None,
+            }
+            scale = float(optimizer.scale) if trac_active else None
+            run.log_update(task, batch_size, finished_returns, scale, fields, checkpoint_state, label=f"{GAME_NAMES[game]} ")
+            if run.stop_requested:
+                break
+    sys.exit(run.exit_code)
+
+
+# ==================================================================================================
+# Run bookkeeping: run dir, metrics, checkpoint, resume, signals, summary, W&B. Byte-identical in the four
+# lifelong scripts (tests/test_bookkeeping.py checks it), it knows its script only by what parse_cli and
+# Run are given. A fork edits the algorithm above, not this.
+# ==================================================================================================
+import contextlib
+import fcntl
+import importlib.metadata
+import io
+import json
+import shutil
+import subprocess
+import tempfile
+
+import tyro
+
+SCRIPT = os.path.basename(__file__)
+CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other formats are refused
+RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
+SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
+PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "minatar", "mechanic-pytorch", "trac-optimizer", "tyro")
+
+
+def strict_json(value, **dumps_args) -> str:
+    """JSON that every parser reads: NaN and inf become null (json.dumps writes them as bare words); the rest unchanged."""
+    return json.dumps(json.loads(json.dumps(value), parse_constant=lambda _: None), **dumps_args)
+
+
+def refuse(message: str) -> None:
+    """Stop before any work starts: one line on stderr, exit code 2."""
+    sys.exit(print(f"error: {message}", file=sys.stderr) or 2)
+
+
+def parse_cli(Args, validate_args, memory_needs):
+    """(args, checkpoint): the command line's flags (the script's Args, checked by its validate_args, which raises
+    ValueError, and memory_needs), or with --resume the run's own; refused in one line if unusable."""
+    args, checkpoint = tyro.cli(Args), None
+    if args.resume is not None:
+        run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
+        if args.run_dir is not None and os.path.realpath(args.run_dir) != os.path.realpath(run_dir):
+            refuse(f"--run-dir {args.run_dir} cannot be given beside --resume {run_dir}: a run continues in its own dir")
+        if os.path.exists(path):
+            try:  # a torn write, garbage, a file that unpickles to code, another script's or version's: all refused
+                checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+                found = f"it is a checkpoint of {checkpoint.get('script')}, format {checkpoint.get('format')}"
+            except Exception as error:
+                checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
+            if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
+                refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
+        try:  # without a checkpoint (killed before the first, or kept without), a run is in its summary's flags
+            summary = json.load(open(os.path.join(run_dir, "summary.json")))
+            saved, completed = checkpoint["args"] if checkpoint else summary["args"], summary.get("completed") is True
+            default = Args(**{**saved, "resume": run_dir, "run_dir": run_dir})  # TypeError: another script's flags
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            refuse(f"--resume {run_dir}: no run of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
+        args = tyro.cli(Args, default=default)  # the command line's flags over the run's
+        for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
+            if getattr(args, name) != saved[name]:
+                refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; see --help)")
+        metrics = os.path.join(run_dir, "metrics.jsonl")  # cut to the checkpoint's rows when the run starts
+        if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
+            refuse(
+                f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
+                "were lost; start it over in a new --run-dir"
+            )
+        if completed:  # never started over, nor touched: one line, exit code 0
+            sys.exit(print(f"{run_dir} holds a completed run ({summary.get('updates')} updates): nothing to resume"))
+    for name, value in dataclasses.asdict(args).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            refuse(f"--{name.replace('_', '-')} must be a finite number, got {value}")
+    if not 0 <= args.seed < 2**32:
+        refuse(f"--seed must be in [0, 2**32), got {args.seed}")
+    try:
+        validate_args(args)
+        needs, memory = memory_needs(args), os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except ValueError as error:  # the script's own reason, in one line
+        refuse(str(error))
+    if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
+        memory = min(memory, torch.cuda.mem_get_info()[1])
+    if sum(needs.values()) > memory:
+        refuse(
+            f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
+            f"machine has {memory / 2**30:.1f} GiB"
+        )
+    return args, checkpoint
+
+
+class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
+    """`with Run(...) as run:` around the loop, which calls run.log_update() every update and stops on stop_requested;
+    leaving the block saves the last checkpoint and summary.json, whatever happened."""
+
+    def __init__(self, args, checkpoint, run_name: str, description: dict, total_updates: int):
+        # description: the summary's fields that name the run (env_id, num_tasks, the task length)
+        self.args, self.description, self.total_updates, self.state, self.wandb = args, description, total_updates, None, None
+        fresh = {"updates": 0, "global_step": 0, "cumulative_reward": 0.0, "last_return": 0.0, "last_scale": None}
+        tasks = {"task_return_sum": [0.0] * description["num_tasks"], "task_return_count": [0] * description["num_tasks"]}
+        self.stats = checkpoint["stats"] if checkpoint else {**fresh, **tasks, "wall_time_s": 0.0}
+        self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
+        describe = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40"]
+        git = shutil.which("git") and subprocess.run(describe + ["--exclude=*"], capture_output=True, text=True).stdout.strip()
+        installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in importlib.metadata.distributions()}
+        clean = not git.endswith("-dirty") if git else None
+        self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": clean, "python": sys.version.split()[0]}
+        self.code["packages"] = {name: installed.get(name) for name in PACKAGES}
+        try:
+            os.makedirs(args.run_dir or "runs", exist_ok=True)
+            if args.run_dir is None:  # a dir of its own, even for two identical commands in one second
+                args.run_dir = tempfile.mkdtemp(prefix=run_name + "-", dir="runs")
+            self.dir, self.path = args.run_dir, {name: os.path.join(args.run_dir, name) for name in RUN_FILES}
+            self.lock = os.open(self.dir, os.O_RDONLY)  # held until this process ends, however it ends
+            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if not args.resume and any(os.path.exists(path) for path in self.path.values()):
+                refuse(f"{self.dir} already holds a run; continue it with --resume {self.dir} or pick another --run-dir")
+            if args.track:  # the run's own W&B run when resumed (or `wandb agent`'s); before the run's files, so that
+                import wandb  # a failed start (no login: W&B's own error) leaves no run behind
+
+                self.wandb = wandb.init(
+                    project=args.wandb_project_name,
+                    entity=args.wandb_entity,
+                    dir=self.dir,
+                    name=os.path.basename(os.path.normpath(self.dir)),
+                    config=dataclasses.asdict(args),
+                    resume="allow",
+                    id=os.environ.get("WANDB_RUN_ID", self.wandb_run_id),
+                )
+                self.wandb_run_id = self.wandb.id
+            with open(self.path["metrics.jsonl"], "ab") as f:
+                f.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
+            self.save(checkpoint=False, completed=False)
+        except BlockingIOError:  # the lock: another process runs in this dir
+            refuse(f"{args.run_dir} is in use by another process")
+        except OSError as error:  # a read-only or full disk, a path through a file
+            refuse(f"cannot write the run's files in {args.run_dir or 'runs'}: {error.strerror or error}")
+        if args.resume and checkpoint:
+            print(f"notice: resuming {self.dir} after update {self.checkpointed}", file=sys.stderr)
+        elif args.resume:
+            print(f"notice: {self.dir} has no checkpoint yet: starting the run over from update 1", file=sys.stderr)
+        self.next_update, self.exit_code, self.stop_requested = self.stats["updates"] + 1, 0, 0
+        print(f"{SCRIPT}: updates {self.next_update}-{total_updates}, outputs in {self.dir}", flush=True)
+        self.started, self.wall_time_before, self.clock, self.last_print = time.time(), self.stats["wall_time_s"], None, 0
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self.request_stop)
+
+    def request_stop(self, signum, frame):
+        if self.stop_requested:  # a second signal stops at once
+            raise KeyboardInterrupt
+        self.stop_requested = signum
+        print(f"\nnotice: {signal.Signals(signum).name}: stopping after this update (again to stop now)", file=sys.stderr)
+
+    def restore_rng(self, checkpoint: dict) -> None:  # torch's generators: the scripts draw from no other global one
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"] or [])  # none saved by a run that never used CUDA
+
+    def log_update(self, task: int, steps: int, episode_returns: list, scale, fields: dict, state, label="") -> None:
+        """A metrics row (episode_return: the mean over the episodes that ended in the rollout); a checkpoint when due."""
+        stats, now, self.state = json.loads(json.dumps(self.stats)), time.time(), state  # self.stats once the row is written
+        stats["updates"], stats["global_step"], stats["last_scale"] = stats["updates"] + 1, stats["global_step"] + steps, scale
+        if episode_returns:  # else the last return counts again in cumulative_reward (the paper's metric)
+            stats["last_return"] = sum(episode_returns) / len(episode_returns)
+            stats["task_return_sum"][task] += stats["last_return"]
+            stats["task_return_count"][task] += 1
+        stats["cumulative_reward"] += stats["last_return"]
+        stats["wall_time_s"] = self.wall_time_before + now - self.started
+        self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
+        sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
+        row = {
+            "update": stats["updates"],
+            "global_step": stats["global_step"],
+            "task": task,
+            "episode_return": stats["last_return"] if episode_returns else None,
+            "episodes": len(episode_returns),
+            "scale": scale,
+            "sps": sps,
+            **fields,
+        }
+        self.write("metrics.jsonl", (strict_json(row) + "\n").encode())
+        self.stats = stats  # once the row is written: the summary counts the rows written
+        if self.wandb is not None:
+            self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
+        if now - self.last_print >= 10 or stats["updates"] == self.total_updates:
+            print(
+                f"task {task} (of 0-{self.description['num_tasks'] - 1}) {label}update {stats['updates']}/"
+                f"{self.total_updates} step {stats['global_step']} return {stats['last_return']:.1f} "
+                f"S {'-' if scale is None else f'{scale:.4g}'} sps {sps or '-'}",
+                flush=True,
+            )
+            self.last_print = now
+        every = self.args.checkpoint_every  # periodic checkpoints; leaving the block saves the last one
+        if every and stats["updates"] % every == 0 and stats["updates"] < self.total_updates and not self.stop_requested:
+            self.save(checkpoint=True, completed=False)
+
+    def save(self, checkpoint: bool, completed: bool) -> None:
+        """summary.json (strict JSON), then a checkpoint if asked: a checkpoint that does not fit leaves the last one."""
+        stats, buffer = self.stats, io.BytesIO()
+        task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
+        sps = int(stats["global_step"] / max(stats["wall_time_s"], 1e-9))
+        summary = {"script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed}
+        summary |= {"updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed}
+        summary |= {"cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means}
+        summary |= {"final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"], "sps": sps}
+        summary |= {"code": self.code, "args": dataclasses.asdict(self.args)}
+        self.write("summary.json", strict_json(summary, indent=2).encode())
+        if checkpoint:  # with the length of metrics.jsonl, which a resume cuts back to
+            cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
+            rng = {"torch": torch.get_rng_state(), "cuda": cuda}
+            saved = {**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"], "stats": stats}
+            saved |= {"args": dataclasses.asdict(self.args), "wandb_run_id": self.wandb_run_id, "rng": rng}
+            saved["metrics_bytes"] = os.path.getsize(self.path["metrics.jsonl"])
+            torch.save(saved, buffer)
+            self.write("checkpoint.pt", buffer.getvalue())
+            self.checkpointed = stats["updates"]
+
+    def write(self, name: str, data: bytes) -> None:
+        """A run file written whole (metrics.jsonl: appended to; the others: via a .tmp), or left as it was and an OSError."""
+        path, size = (
+            (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
+        )
+        try:
+            with open(path, "ab" if size else "wb") as f:  # "wb": a .tmp file, or an empty metrics.jsonl
+                f.write(data)
+            os.replace(path, self.path[name])
+        except BaseException as error:  # a full disk, a file made read-only, a second Ctrl-C
+            with contextlib.suppress(OSError):
+                os.truncate(path, size) if path == self.path[name] else os.remove(path)
+            raise OSError(error.errno, error.strerror, self.path[name]) if isinstance(error, OSError) else error
+
+    def __exit__(self, error_type, error, traceback):
+        """The last checkpoint (always when stopped early, none after an error), summary.json and one line."""
+        completed = error_type is None and self.stats["updates"] == self.total_updates
+        checkpoint = error_type is None and self.state is not None and (self.args.checkpoint_every or not completed)
+        try:
+            self.save(checkpoint, completed)
+        except OSError as save_error:  # the summary is written first: it fits a disk that the checkpoint fills
+            completed, error_type, error = False, error_type or OSError, error or save_error
+        if self.wandb is not None:
+            self.wandb.finish(exit_code=0 if error_type is None else 1)
+        if completed:
+            print(f"done: cumulative_reward {self.stats['cumulative_reward']:.1f}, outputs in {self.dir}")
+            return True
+        if error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
+            return False  # a crash keeps its traceback
+        stopped = error_type in (None, KeyboardInterrupt)  # by a signal: exit 128 + its number (130 Ctrl-C, 143 TERM)
+        self.exit_code = (
+            128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
+        )
+        what = f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}"
+        if error_type is None:
+            what = f"interrupted after update {self.stats['updates']}"
+        saved = f"the checkpoint of update {self.checkpointed}" if self.checkpointed else "no checkpoint yet"
+        print(
+            f"{what}/{self.total_updates}; {self.dir} holds its metrics and {saved}: continue with --resume {self.dir}",
+            file=sys.stderr,
+        )
+        return True
+
+
+# End of the run bookkeeping. =====================================================================
+
+if __name__ == "__main__":
+    main()
