@@ -18,7 +18,7 @@ from sweep import read_summary  # noqa: E402, F401  (the one reader of summary.j
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
 
 
-SCRIPTS = ("ppo_control_lifelong.py", "ppo_procgen_lifelong.py", "ppo_atari_lifelong.py")
+SCRIPTS = ("ppo_control_lifelong.py", "ppo_procgen_lifelong.py", "ppo_atari_lifelong.py", "ppo_minatar_lifelong.py")
 # Each script's tiny run on the CPU: 2 tasks of 3 updates, 2 envs, episodes short enough to end in every rollout.
 # Every script test starts from these flags; tyro keeps a flag's last value, so a test names only what it changes
 # after them (`*TINY[script], "--num-tasks", "3"`).
@@ -32,6 +32,9 @@ TINY = {
     # episodes that end inside every 32-step rollout, and 84x84 frames, fast on a CPU.
     "ppo_atari_lifelong.py": "--games UpNDown,Galaxian --num-tasks 2 --num-envs 2 --num-steps 32 --num-minibatches 2 "
     "--update-epochs 1 --steps-per-task 192 --max-episode-frames 128 --preprocessing deepmind --no-cuda".split(),
+    # Two games whose random play scores within a few dozen steps (a brick, an alien).
+    "ppo_minatar_lifelong.py": "--games Breakout,SpaceInvaders --num-tasks 2 --num-envs 2 --num-steps 32 --num-minibatches 2 "
+    "--steps-per-task 192 --no-cuda".split(),
 }
 TINY_UPDATES = 6
 

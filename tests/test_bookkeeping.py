@@ -1,6 +1,6 @@
-"""The run bookkeeping the three scripts share: one block, the same behaviour. The first test checks
+"""The run bookkeeping the lifelong scripts share: one block, the same behaviour. The first test checks
 that the block is byte-identical; its logic is then tested on one script, and each script's own
-wiring into it (validation, sizes, warm start, checkpoint name, resume) on all three.
+wiring into it (validation, sizes, warm start, checkpoint name, resume) on every script.
 
 Every refusal must be one line on stderr with exit code 2, within seconds and before any
 environment starts; resumes take the run's own flags; no run dir is ever shared or silently lost.
@@ -32,11 +32,13 @@ HUGE = {
     "ppo_control_lifelong.py": ["--num-envs", "1000000"],
     "ppo_procgen_lifelong.py": ["--num-envs", "100000", "--steps-per-task", "1000000000"],
     "ppo_atari_lifelong.py": ["--num-envs", "100000", "--steps-per-task", "1000000000"],
+    "ppo_minatar_lifelong.py": ["--num-envs", "100000000", "--steps-per-task", "100000000000"],
 }
 LONG_WARM_START = {
     "ppo_control_lifelong.py": ["--warmstart-updates", "6"],
     "ppo_procgen_lifelong.py": ["--warmstart-steps", "384"],
     "ppo_atari_lifelong.py": ["--warmstart-steps", "384"],
+    "ppo_minatar_lifelong.py": ["--warmstart-steps", "384"],
 }
 
 
@@ -142,12 +144,14 @@ def test_the_shared_args_have_one_order_and_one_docstring():
     )
     docs = [dict(fields(script)) for script in SCRIPTS]
     orders = [[name for name, _ in fields(script) if name in shared] for script in SCRIPTS]
-    assert orders[0] == orders[1] == orders[2] and len(orders[0]) == len(shared)
+    assert all(order == orders[0] for order in orders) and len(orders[0]) == len(shared)
     for name in shared:
         if name not in ("optimizer", "learning_rate", "adam_eps", "trac_betas", "trac_eps", "num_envs", "num_steps"):
             # control's episode mode, frozen policy, Mechanic and the authors' TRAC say more
-            assert docs[0][name] == docs[1][name] == docs[2][name], name
-    assert docs[1]["num_steps"] == docs[2]["num_steps"].replace("2000", "1000")
+            assert all(doc[name] == docs[0][name] for doc in docs), name
+    assert (
+        docs[1]["num_steps"] == docs[2]["num_steps"].replace("2000", "1000") and docs[3]["num_steps"] == docs[2]["num_steps"]
+    )
 
 
 def malicious_checkpoint(path, marker):
@@ -177,7 +181,7 @@ SCRIPT_SPECIFIC_REFUSALS = (
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script, completed_runs, tmp_path):
-    other = completed_runs[SCRIPTS[(SCRIPTS.index(script) + 1) % 3]]
+    other = completed_runs[SCRIPTS[(SCRIPTS.index(script) + 1) % len(SCRIPTS)]]
     own = completed_runs[script]
     dirs = {name: tmp_path / name for name in ("garbage", "truncated", "foreign", "crafted", "short", "empty")}
     for path in dirs.values():
@@ -327,7 +331,7 @@ def test_default_run_dirs_never_collide(tmp_path):
 
 def test_summaries_share_their_keys(completed_runs):
     keys = [set(read_summary(completed_runs[script])) for script in SCRIPTS]
-    assert keys[0] == keys[1] == keys[2]
+    assert all(key_set == keys[0] for key_set in keys)
     assert {
         "script",
         "env_id",
@@ -436,6 +440,7 @@ DIVERGING = {  # (flags, the error, the last good update)
         "ppo_control_lifelong.py": (["--minibatch-size", "8"], "the weights are not finite", 0),
         "ppo_procgen_lifelong.py": (["--update-epochs", "1"], "the weights are not finite", 0),
         "ppo_atari_lifelong.py": ([], "the weights are not finite", 0),
+        "ppo_minatar_lifelong.py": ([], "the weights are not finite", 0),
     },
     "logits": {
         "ppo_control_lifelong.py": (
@@ -449,6 +454,11 @@ DIVERGING = {  # (flags, the error, the last good update)
             1,
         ),
         "ppo_atari_lifelong.py": (["--num-minibatches", "1"], "the policy's logits are not finite", 1),
+        "ppo_minatar_lifelong.py": (
+            ["--num-minibatches", "1", "--update-epochs", "1"],
+            "the policy's logits are not finite",
+            1,
+        ),
     },
 }
 
