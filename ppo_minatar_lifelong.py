@@ -328,6 +328,15 @@ class ConvSequence(nn.Module):
         return self.res1(self.res0(self.pool(self.conv(x))))
 
 
+def nonfinite_logits(inputs: torch.Tensor, agent: nn.Module) -> FloatingPointError:
+    """The error for logits that are not finite (the weights are, checked after each update): an input past float32's
+    range (not the updates' fault), or weights that the updates grew until the forward pass overflows."""
+    if not torch.isfinite(inputs.float()).all():
+        return FloatingPointError("the observations are not finite in float32 (they overflow it: not the updates' fault)")
+    largest = max(float(weight.detach().abs().max()) for weight in agent.parameters())
+    return FloatingPointError(f"the policy's logits are not finite (the updates diverged: a weight reached {largest:.3g})")
+
+
 class Agent(nn.Module):
     """A trunk, MinAtar's network or the IMPALA CNN, then Linear policy and value heads (orthogonal, gains 0.01 and 1)."""
 
@@ -358,7 +367,7 @@ class Agent(nn.Module):
         log_probs = torch.log_softmax(self.actor(hidden), dim=1)
         if action is None:
             if not torch.isfinite(log_probs).all():  # on CUDA, multinomial would die with a device-side assert
-                raise FloatingPointError("the policy's logits are not finite (the updates diverged)")
+                raise nonfinite_logits(frames, self)
             action = torch.multinomial(log_probs.exp(), 1).squeeze(1)
         log_prob = log_probs.gather(1, action.unsqueeze(1)).squeeze(1)
         entropy = -(log_probs.exp() * log_probs).sum(1)
@@ -568,6 +577,7 @@ def main():
 # ==================================================================================================
 import contextlib
 import fcntl
+import hashlib
 import importlib.metadata
 import io
 import json
@@ -578,7 +588,7 @@ import tempfile
 import tyro
 
 SCRIPT = os.path.basename(__file__)
-CHECKPOINT_FORMAT = 4  # raised whenever a checkpoint's contents change; other formats are refused
+CHECKPOINT_FORMAT = 5  # raised whenever a checkpoint's contents change; other formats are refused
 RUN_FILES = ("metrics.jsonl", "summary.json", "checkpoint.pt")
 SAFE_TO_CHANGE_ON_RESUME = ("cuda", "track", "wandb_project_name", "wandb_entity", "checkpoint_every")  # watching only
 PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "procgen-mirror", "minatar", "mechanic-pytorch", "trac-optimizer", "tyro")
@@ -598,6 +608,9 @@ def parse_cli(Args, validate_args, memory_needs):
     """(args, checkpoint): the command line's flags (the script's Args, checked by its validate_args, which raises
     ValueError, and memory_needs), or with --resume the run's own; refused in one line if unusable."""
     args, checkpoint = tyro.cli(Args), None
+    for flag, value in (("run-dir", args.run_dir), ("resume", args.resume), ("exp-name", args.exp_name or "")):
+        if value == "" or flag == "exp-name" and "/" in value:
+            refuse(f"--{flag} must be {'a name without /' if flag == 'exp-name' else 'a directory'}, got {value!r}")
     if args.resume is not None:
         run_dir, path = args.resume, os.path.join(args.resume, "checkpoint.pt")
         if args.run_dir is not None and os.path.realpath(args.run_dir) != os.path.realpath(run_dir):
@@ -610,22 +623,31 @@ def parse_cli(Args, validate_args, memory_needs):
                 checkpoint, found = None, f"{type(error).__name__}: it is damaged or not a checkpoint"
             if checkpoint is None or (checkpoint.get("script"), checkpoint.get("format")) != (SCRIPT, CHECKPOINT_FORMAT):
                 refuse(f"{path} cannot be read as a checkpoint of {SCRIPT}, format {CHECKPOINT_FORMAT} ({found})")
+        summary_path, metrics = os.path.join(run_dir, "summary.json"), os.path.join(run_dir, "metrics.jsonl")
         try:  # without a checkpoint (killed before the first, or kept without), a run is in its summary's flags
-            summary = json.load(open(os.path.join(run_dir, "summary.json")))
-            saved, completed = checkpoint["args"] if checkpoint else summary["args"], summary.get("completed") is True
-            default = Args(**{**saved, "resume": run_dir, "run_dir": run_dir})  # TypeError: another script's flags
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            refuse(f"--resume {run_dir}: no run of {SCRIPT} there (no checkpoint.pt or summary.json of it)")
+            summary, damage = json.load(open(summary_path)), f"not {SCRIPT}'s"
+            summary = summary if isinstance(summary, dict) and isinstance(summary.get("args"), dict) else None
+        except (OSError, ValueError) as error:
+            summary, damage = None, "missing" if isinstance(error, FileNotFoundError) else f"damaged ({type(error).__name__})"
+        if checkpoint and summary and summary.get("run_id") != checkpoint["run_id"]:  # a checkpoint copied from another
+            refuse(f"{path} is not this run's: its run id is {checkpoint['run_id']}, {summary_path}'s {summary.get('run_id')}")
+        try:  # TypeError: no summary, or another script's flags
+            saved, completed = checkpoint["args"] if checkpoint else summary["args"], bool(summary) and summary["completed"]
+            default = Args(**{**saved, "resume": run_dir, "run_dir": run_dir})
+        except (TypeError, KeyError):
+            refuse(f"--resume {run_dir}: no run of {SCRIPT} there (no checkpoint.pt, and its summary.json is {damage})")
         args = tyro.cli(Args, default=default)  # the command line's flags over the run's
         for name in sorted(set(saved) - {"resume", "run_dir", *SAFE_TO_CHANGE_ON_RESUME}):
             if getattr(args, name) != saved[name]:
                 refuse(f"--{name.replace('_', '-')} cannot change on --resume (the run has {saved[name]!r}; see --help)")
-        metrics = os.path.join(run_dir, "metrics.jsonl")  # cut to the checkpoint's rows when the run starts
-        if checkpoint and (os.path.getsize(metrics) if os.path.exists(metrics) else 0) < checkpoint["metrics_bytes"]:
-            refuse(
-                f"{metrics} is shorter than at the checkpoint of update {checkpoint['update']}: the run's metrics "
-                "were lost; start it over in a new --run-dir"
-            )
+        kept = open(metrics, "rb").read(checkpoint["metrics_bytes"]) if checkpoint and os.path.exists(metrics) else b""
+        update = checkpoint and checkpoint["update"]  # the checkpoint covers the rows of updates 1 to this
+        if checkpoint and len(kept) < checkpoint["metrics_bytes"]:
+            refuse(f"{metrics} is shorter than at the checkpoint of update {update}: rows were lost; start over in a new dir")
+        if checkpoint and hashlib.sha256(kept).hexdigest() != checkpoint["metrics_sha256"]:
+            refuse(f"{metrics}: its first {update} rows are not those of the checkpoint (edited, or another run's checkpoint)")
+        if checkpoint and summary is None:
+            print(f"notice: {summary_path} is {damage}: rewritten from {path}", file=sys.stderr)
         if completed:  # never started over, nor touched: one line, exit code 0
             sys.exit(print(f"{run_dir} holds a completed run ({summary.get('updates')} updates): nothing to resume"))
     for name, value in dataclasses.asdict(args).items():
@@ -640,11 +662,8 @@ def parse_cli(Args, validate_args, memory_needs):
         refuse(str(error))
     if args.cuda and torch.cuda.is_available():  # the rollout lives on the GPU: the smaller memory bounds the run
         memory = min(memory, torch.cuda.mem_get_info()[1])
-    if sum(needs.values()) > memory:
-        refuse(
-            f"{max(needs, key=needs.get)} needs about {sum(needs.values()) / 2**30:.1f} GiB of memory; this "
-            f"machine has {memory / 2**30:.1f} GiB"
-        )
+    if (need := sum(needs.values()) / 2**30) > memory / 2**30:
+        refuse(f"{max(needs, key=needs.get)} needs about {need:.1f} GiB of memory; this machine has {memory / 2**30:.1f} GiB")
     return args, checkpoint
 
 
@@ -659,6 +678,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         tasks = {"task_return_sum": [0.0] * description["num_tasks"], "task_return_count": [0] * description["num_tasks"]}
         self.stats = checkpoint["stats"] if checkpoint else {**fresh, **tasks, "wall_time_s": 0.0}
         self.checkpointed, self.wandb_run_id = (checkpoint["update"], checkpoint["wandb_run_id"]) if checkpoint else (0, None)
+        self.run_id = checkpoint["run_id"] if checkpoint else os.urandom(8).hex()  # binds a checkpoint to its run's files
         describe = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe", "--always", "--dirty", "--abbrev=40"]
         git = shutil.which("git") and subprocess.run(describe + ["--exclude=*"], capture_output=True, text=True).stdout.strip()
         installed = {d.metadata["Name"].lower().replace("_", "-"): d.version for d in importlib.metadata.distributions()}
@@ -689,6 +709,8 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
                 self.wandb_run_id = self.wandb.id
             with open(self.path["metrics.jsonl"], "ab") as f:
                 f.truncate(checkpoint["metrics_bytes"] if checkpoint else 0)  # rows past the checkpoint: redone
+            with open(self.path["metrics.jsonl"], "rb") as f:  # of the rows kept; each row written adds to it
+                self.metrics_digest = hashlib.file_digest(f, "sha256")
             self.save(checkpoint=False, completed=False)
         except BlockingIOError:  # the lock: another process runs in this dir
             refuse(f"{args.run_dir} is in use by another process")
@@ -726,17 +748,11 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         stats["wall_time_s"] = self.wall_time_before + now - self.started
         self.clock = self.clock or (now, stats["global_step"])  # speed counts from the session's first update on
         sps = int((stats["global_step"] - self.clock[1]) / (now - self.clock[0])) if now > self.clock[0] else None
-        row = {
-            "update": stats["updates"],
-            "global_step": stats["global_step"],
-            "task": task,
-            "episode_return": stats["last_return"] if episode_returns else None,
-            "episodes": len(episode_returns),
-            "scale": scale,
-            "sps": sps,
-            **fields,
-        }
-        self.write("metrics.jsonl", (strict_json(row) + "\n").encode())
+        row = {"update": stats["updates"], "global_step": stats["global_step"], "task": task}
+        row |= {"episode_return": stats["last_return"] if episode_returns else None, "episodes": len(episode_returns)}
+        row |= {"scale": scale, "sps": sps, **fields}
+        self.write("metrics.jsonl", line := (strict_json(row) + "\n").encode())
+        self.metrics_digest.update(line)
         self.stats = stats  # once the row is written: the summary counts the rows written
         if self.wandb is not None:
             self.wandb.log({k: v for k, v in row.items() if not isinstance(v, list)}, step=stats["global_step"])
@@ -757,7 +773,8 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         stats, buffer = self.stats, io.BytesIO()
         task_means = [s / n if n else None for s, n in zip(stats["task_return_sum"], stats["task_return_count"])]
         sps = int(stats["global_step"] / max(stats["wall_time_s"], 1e-9))
-        summary = {"script": SCRIPT, **self.description, "optimizer": self.args.optimizer, "seed": self.args.seed}
+        summary = {"script": SCRIPT, "run_id": self.run_id, **self.description}  # run_id: its checkpoint's too
+        summary |= {"optimizer": self.args.optimizer, "seed": self.args.seed}
         summary |= {"updates": stats["updates"], "total_timesteps": stats["global_step"], "completed": completed}
         summary |= {"cumulative_reward": stats["cumulative_reward"], "task_mean_return": task_means}
         summary |= {"final_scale": stats["last_scale"], "wall_time_s": stats["wall_time_s"], "sps": sps}
@@ -768,16 +785,16 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
             rng = {"torch": torch.get_rng_state(), "cuda": cuda}
             saved = {**self.state(), "script": SCRIPT, "format": CHECKPOINT_FORMAT, "update": stats["updates"], "stats": stats}
             saved |= {"args": dataclasses.asdict(self.args), "wandb_run_id": self.wandb_run_id, "rng": rng}
-            saved["metrics_bytes"] = os.path.getsize(self.path["metrics.jsonl"])
+            saved |= {"run_id": self.run_id, "metrics_bytes": os.path.getsize(self.path["metrics.jsonl"])}
+            saved["metrics_sha256"] = self.metrics_digest.hexdigest()  # of the rows it covers, checked on resume
             torch.save(saved, buffer)
             self.write("checkpoint.pt", buffer.getvalue())
             self.checkpointed = stats["updates"]
 
     def write(self, name: str, data: bytes) -> None:
         """A run file written whole (metrics.jsonl: appended to; the others: via a .tmp), or left as it was and an OSError."""
-        path, size = (
-            (self.path[name], os.path.getsize(self.path[name])) if name == "metrics.jsonl" else (self.path[name] + ".tmp", 0)
-        )
+        path = self.path[name] if name == "metrics.jsonl" else self.path[name] + ".tmp"
+        size = os.path.getsize(path) if name == "metrics.jsonl" else 0
         try:
             with open(path, "ab" if size else "wb") as f:  # "wb": a .tmp file, or an empty metrics.jsonl
                 f.write(data)
@@ -803,9 +820,7 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         if error_type is not None and not issubclass(error_type, (OSError, KeyboardInterrupt, FloatingPointError)):
             return False  # a crash keeps its traceback
         stopped = error_type in (None, KeyboardInterrupt)  # by a signal: exit 128 + its number (130 Ctrl-C, 143 TERM)
-        self.exit_code = (
-            128 + (self.stop_requested or signal.SIGINT) if stopped else 2 if issubclass(error_type, OSError) else 1
-        )
+        self.exit_code = 128 + (self.stop_requested or signal.SIGINT) if stopped else 1 + issubclass(error_type, OSError)
         what = f"error: {'stopped at once' if stopped else error}, in update {self.stats['updates'] + 1}"
         if error_type is None:
             what = f"interrupted after update {self.stats['updates']}"

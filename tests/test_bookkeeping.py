@@ -183,7 +183,8 @@ SCRIPT_SPECIFIC_REFUSALS = (
 def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script, completed_runs, tmp_path):
     other = completed_runs[SCRIPTS[(SCRIPTS.index(script) + 1) % len(SCRIPTS)]]
     own = completed_runs[script]
-    dirs = {name: tmp_path / name for name in ("garbage", "truncated", "foreign", "crafted", "short", "empty")}
+    names = ("garbage", "truncated", "foreign", "crafted", "short", "empty", "swapped rows", "another run's summary")
+    dirs = {name: tmp_path / name for name in names}
     for path in dirs.values():
         path.mkdir()
     (dirs["garbage"] / "checkpoint.pt").write_bytes(b"not a checkpoint at all")
@@ -196,6 +197,12 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
         shutil.copy(own / name, dirs["short"] / name)
     metrics_before = b"".join((own / "metrics.jsonl").read_bytes().splitlines(keepends=True)[:3])
     (dirs["short"] / "metrics.jsonl").write_bytes(metrics_before)  # the checkpoint is at update 6
+    for name in ("swapped rows", "another run's summary"):
+        shutil.copytree(own, dirs[name], dirs_exist_ok=True)
+    rows = (own / "metrics.jsonl").read_bytes().splitlines(keepends=True)
+    (dirs["swapped rows"] / "metrics.jsonl").write_bytes(b"".join([rows[0], rows[2], rows[1], *rows[3:]]))  # same length
+    summary = read_summary(own) | {"run_id": "0123456789abcdef"}  # as if checkpoint.pt were copied in from another run
+    (dirs["another run's summary"] / "summary.json").write_text(json.dumps(summary))
     (tmp_path / "a_file").write_text("")
     dirs["no metrics"] = tmp_path / "no metrics"
     shutil.copytree(own, dirs["no metrics"])
@@ -237,6 +244,11 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
         ),
         "metrics deleted": (["--resume", str(dirs["no metrics"])], "is shorter than at the checkpoint"),
         "empty dir": (["--resume", str(dirs["empty"])], "no run of"),
+        "rows edited by hand": (["--resume", str(dirs["swapped rows"])], "rows are not those of the checkpoint"),
+        "another run's checkpoint": (["--resume", str(dirs["another run's summary"])], "is not this run's: its run id is"),
+        "an empty run dir name": (tiny + ["--run-dir", ""], "--run-dir must be a directory, got ''"),
+        "an empty resume dir name": (["--resume", ""], "--resume must be a directory, got ''"),
+        "an experiment name with a /": (tiny + ["--exp-name", "a/b"], "--exp-name must be a name without /, got 'a/b'"),
         "schedule change on resume": (["--resume", str(own), "--num-tasks", "5"], "--num-tasks cannot change"),
         "algorithm change on resume": (["--resume", str(own), "--learning-rate", "0.5"], "--learning-rate cannot change"),
         "another run dir beside resume": (
@@ -290,6 +302,26 @@ def test_resume_keeps_the_runs_flags_and_allows_the_safe_ones(script, completed_
     assert {path.name: path.read_bytes() for path in run_dir.iterdir()} == files
 
 
+@pytest.mark.parametrize("damage", ["missing", "damaged"])
+def test_a_lost_summary_beside_its_checkpoint_is_rewritten_from_it(damage, completed_runs, tmp_path):
+    script = SCRIPTS[0]  # the shared block's code: one script shows it
+    run_dir = tmp_path / "run"
+    shutil.copytree(completed_runs[script], run_dir)
+    before, metrics = read_summary(run_dir), (run_dir / "metrics.jsonl").read_bytes()
+    if damage == "missing":
+        (run_dir / "summary.json").unlink()
+    else:
+        (run_dir / "summary.json").write_text('{"script": ')
+    result = run(script, "--resume", str(run_dir), "--no-cuda")
+    why = "missing" if damage == "missing" else "damaged (JSONDecodeError)"
+    assert f"notice: {run_dir / 'summary.json'} is {why}: rewritten from {run_dir / 'checkpoint.pt'}" in result.stderr
+    after = read_summary(run_dir)
+    assert after["completed"] is True and (run_dir / "metrics.jsonl").read_bytes() == metrics
+    for key in ("run_id", "updates", "cumulative_reward", "task_mean_return", "final_scale"):
+        assert after[key] == before[key], key
+    assert after["args"] == before["args"] | {"resume": str(run_dir), "run_dir": str(run_dir)}
+
+
 def test_a_run_killed_before_its_first_checkpoint_resumes_by_starting_over(completed_runs, tmp_path):
     script = SCRIPTS[0]  # the start-over logic is the shared block's: one script shows it
     run_dir = tmp_path / "run"
@@ -334,6 +366,7 @@ def test_summaries_share_their_keys(completed_runs):
     assert all(key_set == keys[0] for key_set in keys)
     assert {
         "script",
+        "run_id",
         "env_id",
         "optimizer",
         "seed",
@@ -487,10 +520,11 @@ def test_a_diverged_policy_stops_in_one_line_and_resumes_from_the_last_good_chec
     lines = stderr.strip().splitlines()
     assert rc == 1 and len(lines) == 1, stderr[-2000:]  # no traceback, no CUDA assert
     saved = f"the checkpoint of update {last_good}" if last_good else "no checkpoint yet"
-    assert lines[0] == (
-        f"error: {error} (the updates diverged), in update {last_good + 1}/{TINY_UPDATES}; {run_dir} "
-        f"holds its metrics and {saved}: continue with --resume {run_dir}"
-    )
+    tail = f", in update {last_good + 1}/{TINY_UPDATES}; {run_dir} holds its metrics and {saved}: continue with --resume "
+    tail += str(run_dir)
+    assert lines[0].startswith(f"error: {error} (the updates diverged") and lines[0].endswith(tail), lines[0]
+    if case == "logits":  # the weights are finite but huge: the error says how large (one Adam step of lr 1e30)
+        assert float(re.search(r"a weight reached (\S+)\)", lines[0]).group(1)) > 1e25, lines[0]
     rows, summary = read_metrics(run_dir), read_summary(run_dir)
     assert summary["completed"] is False and summary["updates"] == len(rows) == last_good
     assert all(math.isfinite(row[key]) for row in rows for key in ("policy_loss", "value_loss", "entropy"))

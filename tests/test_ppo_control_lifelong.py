@@ -226,6 +226,7 @@ def test_cartpole_trac_warmstart_gravity_shift(tmp_path):
         (dict(optimizer="adam", warmstart_updates=5), "--warmstart-updates needs --optimizer trac"),
         (dict(env_id="Acrobot-v1", shift="gravity"), "--shift gravity needs --env-id CartPole-v1"),
         (dict(reset_on_shift=True, plasticity_injection=True), "pick one"),
+        (dict(shift_scale=1e308), "--shift-scale must be at most 1e30 (the observations are float32), got 1e+308"),
     ],
 )
 def test_validate_args_rejects(args, message):
@@ -441,3 +442,15 @@ def test_learning_rate_0_is_a_frozen_initial_policy(tmp_path):
     final = torch.load(tmp_path / "frozen" / "checkpoint.pt", weights_only=True)["agent"]
     assert initial.keys() == final.keys() and all(torch.equal(initial[k], final[k]) for k in initial)
     assert all(row["scale"] is None and row["scale_clips"] is None for row in read_metrics(tmp_path / "frozen"))
+
+
+def test_logits_that_are_not_finite_name_their_cause():
+    # The input's fault (an observation past float32's range) or the updates' (weights grown until the forward
+    # pass overflows): the one-line error says which, and how large the weights are.
+    agent = script.Agent(4, 2, script.Args())
+    error = script.nonfinite_logits(torch.tensor([[1.0, float("inf"), 0.0, 0.0]]), agent)
+    assert str(error) == "the observations are not finite in float32 (they overflow it: not the updates' fault)"
+    with torch.no_grad():
+        next(agent.parameters()).fill_(3e30)
+    error = script.nonfinite_logits(torch.ones(1, 4), agent)
+    assert str(error) == "the policy's logits are not finite (the updates diverged: a weight reached 3e+30)"
