@@ -144,10 +144,13 @@ class TRAC(torch.optim.Optimizer):
     ``model.double()``). To start from other weights, load them before building TRAC, or call
     ``reset_reference()`` after loading them.
 
+    A base built with ``maximize=True`` climbs its gradient g, so the tuners take -g (every group must agree).
+
     To save, ``state_dict()`` (it loads with ``weights_only=True``, into a TRAC around the same kind
-    of base). Pickling (``torch.save(optimizer)``) and ``copy.deepcopy`` carry everything too; copy or
-    save the model in the same call, ``copy.deepcopy((model, optimizer))``, so that the copy steps
-    the copied model's parameters.
+    of base, its parameters in the same order, however its groups were added). Pickling
+    (``torch.save(optimizer)``) and ``copy.deepcopy`` carry everything too; copy or save the model
+    in the same call, ``copy.deepcopy((model, optimizer))``, so that the copy steps the copied
+    model's parameters.
 
     Args:
         base: a constructed ``torch.optim.Optimizer`` over the network's parameters.
@@ -165,6 +168,10 @@ class TRAC(torch.optim.Optimizer):
                 f"TRAC cannot wrap {type(base).__name__}: its step() re-evaluates the loss through a "
                 "closure at weights it picks, and TRAC runs the network at other weights"
             )
+        try:  # read once: an iterator would be used up by the check below, leaving no tuner
+            betas = tuple(float(b) for b in betas)
+        except (TypeError, ValueError):
+            raise ValueError(f"betas must be a sequence of numbers in [0, 1), got {betas!r}") from None
         if not betas or not all(0.0 <= b < 1.0 for b in betas):
             raise ValueError(
                 f"betas must be a non-empty sequence in [0, 1), got {betas} (a beta of 1 lets a tuner's "
@@ -172,7 +179,7 @@ class TRAC(torch.optim.Optimizer):
             )
         if not 0.0 < eps < math.inf:  # an infinite eps makes every tuner output inf, and the weights NaN
             raise ValueError(f"eps must be positive and finite, got {eps}")
-        self.betas = tuple(float(b) for b in betas)
+        self.betas = betas
         self._betas_squared = tuple(b * b for b in self.betas)
         self.eps = float(eps)
         # Step 3's constant eps / erfi(1/sqrt 2) (Alg. 2): a tuner's first output is exactly eps in magnitude.
@@ -183,6 +190,7 @@ class TRAC(torch.optim.Optimizer):
         super().__init__([{"params": []}], base.defaults)
         self.base = base
         self._blocks = []
+        self._h_sign()
         self.reset_reference()
 
     @property
@@ -228,6 +236,7 @@ class TRAC(torch.optim.Optimizer):
             return super().add_param_group(param_group)
         self.base.add_param_group(param_group)
         self._register(self.base.param_groups[-1]["params"])
+        self._h_sign()
 
     @torch.no_grad()
     def step(self, closure=None):
@@ -240,10 +249,12 @@ class TRAC(torch.optim.Optimizer):
             return loss
 
         # Step 2 (Alg. 1, h_t): h_t = <g_t, theta_base_t - theta_ref>, before step 1 overwrites theta_base_t.
+        sign = self._h_sign()
         h = _inner_product(self._blocks, grads)
         if h is None:  # a non-finite gradient: nothing moves
             self.nonfinite_steps += 1
             return loss
+        h *= sign
 
         # Step 1 (Alg. 1, the base update): Base steps theta_base_t with g_t.
         # Pointing the parameters at its storage (the displacement, for a translation-invariant
@@ -269,6 +280,14 @@ class TRAC(torch.optim.Optimizer):
             group.get("weight_decay", 0) == 0 for group in self.param_groups
         )
 
+    def _h_sign(self):
+        """-1 for a base that maximizes (it climbs g: the loss it lowers has gradient -g), else 1; checked every
+        step, as a group's maximize may change, and refused where the groups disagree (one S serves them all)."""
+        maximize = {bool(group.get("maximize", False)) for group in self.param_groups}
+        if len(maximize) > 1:
+            raise ValueError("TRAC needs every parameter group to have the same maximize: its one S serves them all")
+        return -1.0 if True in maximize else 1.0
+
     def _update_tuners(self, h):
         h = min(max(h, -MAX_ABS_H), MAX_ABS_H)
         h_squared, eps = h * h, self.eps
@@ -282,19 +301,27 @@ class TRAC(torch.optim.Optimizer):
         )
         self._scale = self._tuner_gain * total
 
-    def _views(self, name):
-        """One kind of per-parameter view (ref_views, delta_views), across all blocks in order."""
-        return [view for block in self._blocks for view in getattr(block, name)]
+    def _slots(self, state=None):
+        """(block, index) of each parameter in the order a state lists them: the base's param_groups' order (the order
+        of the base's own state_dict); for a state saved before TRAC recorded it, the blocks' order, as it was saved."""
+        in_blocks = [(block, i) for block in self._blocks for i in range(len(block.params))]
+        if state is not None and state.get("order") != "param_groups":
+            return in_blocks
+        where = {id(block.params[i]): (block, i) for block, i in in_blocks}
+        ordered = [where.pop(id(p)) for group in self.param_groups for p in group["params"] if id(p) in where]
+        return ordered + [slot for slot in in_blocks if id(slot[0].params[slot[1]]) in where]
 
     def state_dict(self):
         """Everything needed to continue bit for bit: the base's state, reference, base iterate,
         displacement (base iterate - reference) and tuners."""
+        slots = self._slots()
         return {
             "base": self.base.state_dict(),
             "base_class": type(self.base).__name__,
-            "reference": [view.clone() for view in self._views("ref_views")],
-            "base_iterate": [copy for block in self._blocks for copy in block.base_iterate_copies()],
-            "displacement": [view.clone() for view in self._views("delta_views")],
+            "order": "param_groups",
+            "reference": [block.ref_views[i].clone() for block, i in slots],
+            "base_iterate": [block.base_iterate_copy(i) for block, i in slots],
+            "displacement": [block.delta_views[i].clone() for block, i in slots],
             "v": torch.tensor(self._v, dtype=torch.float64),
             "sigma": torch.tensor(self._sigma, dtype=torch.float64),
             "scale": self._scale,
@@ -309,12 +336,13 @@ class TRAC(torch.optim.Optimizer):
         changes nothing."""
         self._check_state(state_dict)
         self.base.load_state_dict(state_dict["base"])  # torch checks the groups before it changes anything
-        offset = 0
+        saved = {id(block): [[None] * len(block.params) for _ in range(3)] for block in self._blocks}
+        for n, (block, i) in enumerate(self._slots(state_dict)):
+            for kind, key in enumerate(("reference", "base_iterate", "displacement")):
+                saved[id(block)][kind][i] = state_dict[key][n]
         with torch.no_grad():
             for block in self._blocks:
-                end = offset + len(block.params)
-                block.load(*(state_dict[key][offset:end] for key in ("reference", "base_iterate", "displacement")))
-                offset = end
+                block.load(*saved[id(block)])
         self._v = state_dict["v"].double().tolist()
         self._sigma = state_dict["sigma"].double().tolist()
         self._scale = float(state_dict["scale"])
@@ -334,7 +362,7 @@ class TRAC(torch.optim.Optimizer):
         for key in ("v", "sigma"):
             if not isinstance(state[key], torch.Tensor) or state[key].shape != (len(self.betas),):
                 raise ValueError(f"TRAC state's {key} must be a tensor of {len(self.betas)} values")
-        shapes = [tuple(view.shape) for view in self._views("ref_views")]
+        shapes = [tuple(block.ref_views[i].shape) for block, i in self._slots(state)]
         for key in ("reference", "base_iterate", "displacement"):
             saved = state[key]
             if len(saved) != len(shapes):
@@ -473,10 +501,10 @@ class _Block:
             view.copy_(weights_before)
         self._point(self.theta_views)
 
-    def base_iterate_copies(self):
+    def base_iterate_copy(self, i):
         if self.base is not None:
-            return [view.clone() for view in self.base_views]
-        return [ref + delta for ref, delta in zip(self.ref_views, self.delta_views)]
+            return self.base_views[i].clone()
+        return self.ref_views[i] + self.delta_views[i]
 
     def load(self, references, base_iterates, displacements):
         # The saved theta_base is kept as saved, in case the next step's base steps a stored one.

@@ -652,3 +652,105 @@ def test_a_sparse_gradient_is_refused_at_the_first_step_changing_nothing():
     with pytest.raises(RuntimeError, match="TRAC needs dense gradients, got a sparse one"):
         optimizer.step()
     assert torch.equal(embedding.weight.detach(), before) and optimizer.scale == 0.0
+
+
+def test_betas_given_as_an_iterator_are_read_once():
+    # The range check used to consume an iterator, leaving zero tuners: S stayed 0 and the weights never moved.
+    torch.manual_seed(0)
+    model = make_model()
+    twin = copy.deepcopy(model)
+    from_iterator = TRAC(torch.optim.Adam(model.parameters(), lr=1e-2), betas=iter([0.9, 0.99]))
+    from_tuple = TRAC(torch.optim.Adam(twin.parameters(), lr=1e-2), betas=(0.9, 0.99))
+    assert from_iterator.betas == (0.9, 0.99)
+    train_steps(model, from_iterator, 20, seed=0)
+    train_steps(twin, from_tuple, 20, seed=0)
+    assert from_iterator.scale == from_tuple.scale != 0.0
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), twin.parameters()))
+    for betas in (iter([]), "0.9", [0.9, None]):
+        with pytest.raises(ValueError, match="betas must be"):
+            TRAC(torch.optim.Adam(make_model().parameters()), betas=betas)
+
+
+def test_a_maximizing_base_gets_the_tuners_sign_right():
+    # Adam(maximize=True) climbs the loss: TRAC on it must step exactly as TRAC on plain Adam with the negated
+    # gradient (it used to feed h with the wrong sign: S went far below 0 and the weights stayed at the reference).
+    climbing, descending = make_params(), make_params()
+    up = TRAC(torch.optim.Adam(climbing, lr=1e-2, maximize=True))
+    down = TRAC(torch.optim.Adam(descending, lr=1e-2))
+    gen = np.random.default_rng(0)
+    n = sum(p.numel() for p in climbing)
+    target = gen.normal(size=n)
+    for _ in range(300):
+        reward_gradient = target - flat(climbing) + 0.1 * gen.normal(size=n)  # of -||theta - target||^2 / 2
+        set_grads(climbing, reward_gradient)
+        set_grads(descending, -reward_gradient)
+        up.step()
+        down.step()
+    assert up.scale == down.scale and up.scale > 0 and up.clipped_steps == down.clipped_steps < 10
+    assert np.array_equal(flat(climbing), flat(descending))
+    assert np.linalg.norm(flat(climbing) - target) < np.linalg.norm(flat(make_params()) - target) / 2
+    # Groups that disagree are refused: at construction, in add_param_group, and at a step that changes nothing.
+    params = make_params()
+    with pytest.raises(ValueError, match="same maximize"):
+        TRAC(torch.optim.Adam([{"params": params[:1], "maximize": True}, {"params": params[1:]}]))
+    optimizer = TRAC(torch.optim.Adam(params[:1], maximize=True))
+    with pytest.raises(ValueError, match="same maximize"):
+        optimizer.add_param_group({"params": params[1:], "maximize": False})
+    optimizer = TRAC(torch.optim.Adam([{"params": params[:1]}, {"params": params[1:]}], lr=1e-2))
+    optimizer.param_groups[1]["maximize"] = True
+    set_grads(params, np.ones(n))
+    before = flat(params)
+    with pytest.raises(ValueError, match="same maximize"):
+        optimizer.step()
+    assert np.array_equal(flat(params), before) and optimizer.base.state == {}
+
+
+def mixed_dtype_params(seed):
+    gen = torch.Generator().manual_seed(seed)
+    return [torch.nn.Parameter(torch.randn(3, 2, generator=gen, dtype=dtype)) for dtype in (torch.float32, torch.float64)] + [
+        torch.nn.Parameter(torch.randn(3, 2, generator=gen))
+    ]
+
+
+def step_with_grads(params, optimizer, steps, seed):
+    """Steps on the loss ||theta - 1||^2 / 2 with noise in its gradient."""
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        for p in params:
+            p.grad = (p.detach().double() - 1 + 0.1 * torch.randn(p.shape, generator=gen, dtype=torch.float64)).to(p.dtype)
+        optimizer.step()
+
+
+def test_a_state_saved_after_add_param_group_loads_into_a_trac_built_with_both_groups():
+    # Mixed dtypes: grown with add_param_group, TRAC lays out [float32 a], [float64 b], [float32 c]; built with both
+    # groups, [float32 a, c], [float64 b]. The state used to list the tensors in that layout, so the load put b's
+    # reference and displacement into c's slots and c's into b's.
+    grown_params = mixed_dtype_params(0)
+    grown = TRAC(torch.optim.Adam(grown_params[:2], lr=1e-1))
+    grown.add_param_group({"params": grown_params[2:]})
+    step_with_grads(grown_params, grown, 5, seed=1)
+    state = copy.deepcopy(grown.state_dict())  # torch's base state_dict shares its step tensors with the live optimizer
+    assert [tuple(t.dtype for t in state[key]) for key in ("reference", "displacement")] == [
+        (torch.float32, torch.float64, torch.float32)
+    ] * 2
+    built_params = [torch.nn.Parameter(p.detach().clone()) for p in grown_params]
+    built = TRAC(torch.optim.Adam([{"params": built_params[:2]}, {"params": built_params[2:]}], lr=1e-1))
+    built.load_state_dict(state)
+    for key in ("reference", "base_iterate", "displacement"):
+        assert_same_state(built.state_dict()[key], state[key])
+    # On: the same steps up to rounding (h adds its dots in another order). The swapped slots were 1.8 off after 5.
+    step_with_grads(grown_params, grown, 20, seed=2)
+    step_with_grads(built_params, built, 20, seed=2)
+    assert built.scale == pytest.approx(grown.scale, rel=1e-6) and grown.scale != 0.0
+    assert all(torch.allclose(a.double(), b.double(), atol=1e-8) for a, b in zip(grown_params, built_params))
+    # A state saved before TRAC recorded its order lists the tensors in its own layout, and still loads as saved.
+    again_params = [torch.nn.Parameter(p.detach().clone()) for p in grown_params]
+    again = TRAC(torch.optim.Adam(again_params[:2], lr=1e-1))
+    again.add_param_group({"params": again_params[2:]})
+    old = copy.deepcopy(grown.state_dict())
+    del old["order"]
+    old = {**old, **{key: [old[key][i] for i in (0, 1, 2)] for key in ("reference", "base_iterate", "displacement")}}
+    again.load_state_dict(old)
+    step_with_grads(grown_params, grown, 3, seed=3)
+    step_with_grads(again_params, again, 3, seed=3)
+    assert all(torch.equal(a, b) for a, b in zip(grown_params, again_params))
