@@ -37,6 +37,7 @@ from sweep import (
     SummaryError,
     arg_defaults,
     env_label,
+    fail,
     method_of,
     parameter_type,
     parse_method_specs,
@@ -150,7 +151,7 @@ def load_runs(roots: list, include_incomplete: bool = False, custom: dict = None
     runs, incomplete, left_out = [], 0, 0
     for root in roots:
         if not os.path.isdir(root):
-            sys.exit(f"error: {root} is not a folder")
+            fail(f"{root} is not a folder")
         for path, dirs, files in sorted(os.walk(root)):
             dirs.sort()
             if "summary.json" not in files:
@@ -243,9 +244,7 @@ def keep_methods(runs: list, spec: str) -> tuple:
     found = ordered_methods(runs)
     missing = [m for m in order if m not in found]
     if not order or missing:
-        sys.exit(
-            f"error: --methods {spec!r}: no runs of {', '.join(missing) or 'any method'}; the runs hold {', '.join(found)}"
-        )
+        fail(f"--methods {spec!r}: no runs of {', '.join(missing) or 'any method'}; the runs hold {', '.join(found)}")
     return [run for run in runs if run.method in order], order
 
 
@@ -531,8 +530,8 @@ def return_range(groups: dict, env: str, methods: list) -> tuple:
         if row.get("episode_return") is not None
     ]
     if not returns or min(returns) == max(returns):  # nothing to map to [0, 1]
-        sys.exit(
-            f"error: {env} cannot be normalized: "
+        fail(
+            f"{env} cannot be normalized: "
             + (f"every episode_return of its runs is {returns[0]:g}" if returns else "its runs have no finished episode")
         )
     return min(returns), max(returns)
@@ -599,7 +598,7 @@ def best_settings(runs: list, name: str) -> dict:
     param = swept_parameter(name)
     if param is None or parameter_type(param) is not float:
         swept = [method for method in METHODS if swept_parameter(method) and parameter_type(swept_parameter(method)) is float]
-        sys.exit(f"error: --best-setting {name!r}: not a method with a swept number ({', '.join(swept)})")
+        fail(f"--best-setting {name!r}: not a method with a swept number ({', '.join(swept)})")
     rewards = {}
     for run in runs:
         if run.method == name or run.method.startswith(name + "-"):
@@ -607,12 +606,12 @@ def best_settings(runs: list, name: str) -> dict:
             seed = run.summary["args"].get("seed")
             rewards.setdefault(run.env, {}).setdefault(value, {})[seed] = cumulative_reward(run.rows)
     if not rewards:
-        sys.exit(f"error: --best-setting {name!r}: no runs of {name}")
+        fail(f"--best-setting {name!r}: no runs of {name}")
     best = {}
     for env, by_value in rewards.items():
         seeds = common_seeds(by_value)
         if not seeds:
-            sys.exit(f"error: --best-setting {name!r}: no seed that every value of {env} has")
+            fail(f"--best-setting {name!r}: no seed that every value of {env} has")
         value = best_value(by_value, seeds)
         best[env] = (value, float(np.mean([by_value[value][seed] for seed in seeds])), seeds)
     return best
@@ -652,14 +651,14 @@ def main() -> None:
     )
     args = parser.parse_args()
     if not args.scale > 0:
-        sys.exit(f"error: --scale must be positive, got {args.scale}")
+        fail(f"--scale must be positive, got {args.scale}")
     _, custom = parse_method_specs(args.method)
     runs = load_runs(args.roots, args.include_incomplete, custom)
     if args.seeds:
         kept = set(parse_seeds(args.seeds))
         runs = [run for run in runs if run.seed in kept]
     if not runs:
-        sys.exit("error: no runs to aggregate under " + ", ".join(args.roots))
+        fail("no runs to aggregate under " + ", ".join(args.roots))
     if args.best_setting:
         best = best_settings(runs, args.best_setting)
         for env in ordered_envs([run for run in runs if run.env in best]):

@@ -19,7 +19,7 @@ import json
 import os
 import sys
 
-from sweep import SummaryError, read_summary
+from sweep import SummaryError, fail, read_summary
 
 
 def plan(src_dir: str, dst_dir: str) -> tuple:
@@ -78,7 +78,7 @@ def main() -> int:
     parser.add_argument("dst", help="the results tree (a path relative to the repo root)")
     args = parser.parse_args()
     if not os.path.isdir(args.src):
-        sys.exit(f"error: {args.src} is not a folder")
+        fail(f"{args.src} is not a folder")
     counts, plans = {"copied": 0, "unchanged": 0, "already collected": 0, "incomplete": 0}, []
     for path, dirs, files in sorted(os.walk(args.src)):
         dirs.sort()
@@ -88,8 +88,8 @@ def main() -> int:
     different = [(src_dir, dst_dir) for src_dir, dst_dir, state, _ in plans if state == "different"]
     if different:
         more = f" (and {len(different) - 1} more)" if len(different) > 1 else ""
-        sys.exit(
-            f"error: {different[0][1]} already holds another copy of a run than {different[0][0]}{more}: "
+        fail(
+            f"{different[0][1]} already holds another copy of a run than {different[0][0]}{more}: "
             "nothing copied; move it away to replace it"
         )
     for src_dir, dst_dir, state, files in plans:

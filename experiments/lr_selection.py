@@ -36,7 +36,7 @@ from aggregate import (  # noqa: E402
     ordered_envs,
     p_text,
 )
-from sweep import arg_defaults  # noqa: E402
+from sweep import arg_defaults, fail  # noqa: E402
 
 ADAM, FAMILY, TRAC = "adam", "adam_lr", "trac"
 PICK_SEEDS = 2
@@ -291,10 +291,10 @@ def main() -> None:
     parser.add_argument("--decimals", type=int, default=0)
     args = parser.parse_args()
     if not args.scale > 0:
-        sys.exit(f"error: --scale must be positive, got {args.scale}")
+        fail(f"--scale must be positive, got {args.scale}")
     data = sweep_of(load_runs(args.roots))
     if not data:
-        sys.exit("error: no env under " + ", ".join(args.roots) + " has both Adam's lr sweep and TRAC")
+        fail("no env under " + ", ".join(args.roots) + " has both Adam's lr sweep and TRAC")
     envs = ordered_envs([run for d in data.values() for run in d["trac"].values()])
     for env in envs:
         note(

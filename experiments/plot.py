@@ -17,7 +17,6 @@ under each bar. The legend's and the bars' "n=" is the number of seeds.
 import argparse
 import math
 import os
-import sys
 
 import matplotlib
 
@@ -35,7 +34,7 @@ from aggregate import (  # noqa: E402
     ordered_envs,
     ordered_methods,
 )
-from sweep import METHOD_PARAMETERS, METHODS, parse_method_specs, swept_parameter  # noqa: E402
+from sweep import METHOD_PARAMETERS, METHODS, fail, parse_method_specs, swept_parameter  # noqa: E402
 
 # A table method has one colour in every figure: its place in the table picks it from a qualitative
 # palette (trac_layernorm black, not a pale trac blue that its band would hide). The table must stay
@@ -269,11 +268,11 @@ def main() -> None:
     parser.add_argument("--bars", choices=("cumulative", "normalized"), help="a bar chart of this score instead")
     args = parser.parse_args()
     if args.smooth < 1:
-        sys.exit(f"error: --smooth must be at least 1, got {args.smooth}")
+        fail(f"--smooth must be at least 1, got {args.smooth}")
     _, custom = parse_method_specs(args.method)
     runs = [run for run in load_runs(args.roots, args.include_incomplete, custom) if run.rows]
     if not runs:
-        sys.exit("error: no runs to plot under " + ", ".join(args.roots))
+        fail("no runs to plot under " + ", ".join(args.roots))
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
     groups, envs = group_runs(runs), ordered_envs(runs)
     os.makedirs(args.out, exist_ok=True)

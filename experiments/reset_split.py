@@ -21,7 +21,7 @@ import numpy as np
 from scipy import stats
 
 from aggregate import carried_returns, group_runs, load_runs, markdown_table, ordered_envs, scale_stats
-from sweep import parse_seeds
+from sweep import fail, parse_seeds
 
 
 def first_update_at_zero(run) -> int:
@@ -123,7 +123,7 @@ def main() -> None:
     parser.add_argument("--decimals", type=int, default=0, help="decimals of cumulative rewards")
     args = parser.parse_args()
     if args.scale <= 0 or args.decimals < 0:
-        parser.error("--scale must be positive and --decimals at least 0")
+        fail("--scale must be positive and --decimals at least 0")
     seeds = parse_seeds(args.seeds) if args.seeds else None
     runs = [run for run in load_runs(args.roots) if seeds is None or run.seed in seeds]
     groups = group_runs(runs)
@@ -134,10 +134,10 @@ def main() -> None:
         if not set(ours) & set(other):
             continue
         if any(scale_stats(run) is None for run in other.values()):
-            parser.error(f"{env}: {args.other}'s runs log no scale S")
+            fail(f"{env}: {args.other}'s runs log no scale S")
         sections.append(report(env, seed_rows(ours, other, args.scale), args.ours, args.other, args.scale, args.decimals))
     if not sections:
-        parser.error(f"no env has runs of both {args.ours} and {args.other} at a common seed")
+        fail(f"no env has runs of both {args.ours} and {args.other} at a common seed")
     print("\n\n".join(sections))
 
 

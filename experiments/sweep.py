@@ -106,10 +106,15 @@ STALE_FILES = (
     "checkpoint.pt.tmp",
     COMMAND_FILE,
 )
+# The args that the grid sets for every run (besides a method's own flags): neither a method nor the flags after
+# "--" may set them, since the one written last would win over the other.
+GRID_ARGS = ("env_id", "games", "seed", "run_dir", "resume")
 
 
 def fail(message: str) -> None:
-    sys.exit(f"error: {message}")
+    """Refuse bad input as the scripts do: one line on stderr, exit code 2, before any work (every tool here uses it)."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 def parameter_type(arg: str):
@@ -226,12 +231,19 @@ def parse_method_specs(specs: list) -> tuple:
         if "=" in spec.split(" ")[0]:
             name, _, flags = spec.partition("=")
             name = name.strip()
-            if not name or name in METHODS or "/" in name:
+            if not name or name in METHODS:
                 fail(f"custom method {spec!r}: give it a new name (not one of {', '.join(METHODS)})")
+            if name in (".", "..") or "/" in name or "\0" in name:  # its runs' dirs are <out>/<env>/<name>/seed<k>
+                fail(f"custom method {name!r}: its name names its runs' folder: give it one without / that is not . or ..")
             try:
-                parse_flags(shlex.split(flags))
+                clash = [arg for arg in parse_flags(shlex.split(flags)) if arg in GRID_ARGS]
             except ValueError as error:
                 fail(f"custom method {name!r}: {error}")
+            if clash:
+                fail(
+                    f"custom method {name!r} sets --{clash[0].replace('_', '-')}, which the grid sets itself (--envs, "
+                    "--seeds and --out set the env, seed and run dir): drop it"
+                )
             names.append(name)
             custom[name] = flags
         else:
@@ -299,7 +311,7 @@ def plan_run(python, script, env, method, seed, out, extra, custom, parameters) 
         fail(f"the flags after --: {error}")
     # The grid sets the env, the seed, the run dir and the method's flags: the same flag after "--" would win
     # over it, running another run than the one the grid names (and two runs in one dir).
-    grid_set = {"env_id", "games", "seed", "run_dir", "resume", *parse_flags(flags)}
+    grid_set = {*GRID_ARGS, *parse_flags(flags)}
     clash = [name for name in extra_args if name in grid_set]
     if clash:
         fail(
@@ -309,6 +321,8 @@ def plan_run(python, script, env, method, seed, out, extra, custom, parameters) 
     label_args = {**parse_flags(flags), **extra_args, ("games" if atari else "env_id"): env_flag_value}
     method_name = method_of(label_args, script, custom)
     name = f"{env_label(label_args)}/{method_name}/seed{seed}"
+    if any(part in ("", ".", "..") for part in name.split("/")):  # an env `..` or `/x`, a --trac-betas `0.9/../..`
+        fail(f"run {name!r}: its run dir would not be {out}/<env>/<method>/seed<k>: an env or value names another folder")
     run_dir = os.path.join(out, name)
     start = [
         python,
@@ -597,6 +611,8 @@ def parse_grid(args: argparse.Namespace) -> tuple:
     script = resolve_script(args.script)
     envs = [env.strip() for env in args.envs.split(",") if env.strip()]
     methods, custom = parse_method_specs(args.methods)
+    if not methods:
+        fail("--methods gives no method")
     check_parameters(methods, custom, parameters)
     seeds = parse_seeds(args.seeds)
     if not envs:

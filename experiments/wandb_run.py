@@ -27,6 +27,7 @@ from sweep import (
     fail,
     lock_run_dir,
     parameter_type,
+    parse_method_specs,
     plan_run,
     record_command,
     resolve_script,
@@ -54,6 +55,14 @@ def main() -> int:
         custom = json.loads(args.define)
     except ValueError:
         fail(f"--define is not JSON: {args.define!r}")
+    if not isinstance(custom, dict) or not all(isinstance(flags, str) for flags in custom.values()):
+        fail(f'--define must be a JSON object of custom methods, {{"name": "--flag value ..."}}, got {args.define!r}')
+    try:
+        extra = shlex.split(args.extra)
+    except ValueError as error:  # an unbalanced quote
+        fail(f"--extra {args.extra!r}: {error}")
+    if custom:  # as sweep.py checks its own: a name and flags that make a run dir of the grid's
+        parse_method_specs([f"{name}={flags}" for name, flags in custom.items()])
     if args.method not in METHODS and args.method not in custom:
         fail(f"unknown method {args.method!r}; choose from {', '.join([*METHODS, *custom])}")
     script = resolve_script(args.script)
@@ -62,9 +71,7 @@ def main() -> int:
     check_script_has_flags(script, [args.method], custom, parameters)
     tracking = ["--track", "--wandb-project-name", args.project]
     tracking += ["--wandb-entity", args.entity] if args.entity else []
-    run = plan_run(
-        args.python, script, args.env, args.method, args.seed, args.out, shlex.split(args.extra) + tracking, custom, parameters
-    )
+    run = plan_run(args.python, script, args.env, args.method, args.seed, args.out, extra + tracking, custom, parameters)
     state, problem = run_state(run, custom)
     command = run.resume_command if state == "resume" else run.start_command
     if state in ("conflict", "changed"):

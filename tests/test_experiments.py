@@ -342,14 +342,14 @@ def test_methods_flag_selects_and_orders_the_columns(hand_made_runs, tmp_path):
     assert rows["Acrobot-v1"][0] == "–"
     assert "against the others" not in out  # trac left out: nothing to compare it with
     assert list(markdown_rows(out, "### Mean return per task: CartPole-v1")[1]) == ["crelu", "adam"]
-    failed = tool("aggregate.py", hand_made_runs, "--methods", "adam,reset", expect_rc=1)
+    failed = tool("aggregate.py", hand_made_runs, "--methods", "adam,reset", expect_rc=2)
     assert failed.stderr.strip().splitlines()[-1] == (  # after the notes on the runs left out
         "error: --methods 'adam,reset': no runs of reset; the runs hold adam, trac, crelu"
     )
     tool("plot.py", hand_made_runs, "--methods", "trac", "--out", tmp_path / "only_trac")
     assert (tmp_path / "only_trac" / "returns.png").stat().st_size > 10_000
     assert (
-        tool("plot.py", hand_made_runs, "--methods", "sgd", expect_rc=1)
+        tool("plot.py", hand_made_runs, "--methods", "sgd", expect_rc=2)
         .stderr.strip()
         .splitlines()[-1]
         .startswith("error: --methods 'sgd': no runs of sgd")
@@ -475,11 +475,11 @@ def test_best_setting_is_the_highest_mean_per_env(tmp_path):
         "CartPole-v1: adamw at 5 has the highest mean cumulative reward, 150.00 on seed(s) 1, 2, those that every value has"
     ) in result.stderr
     assert "Acrobot-v1: adamw at 0.01 has the highest mean cumulative reward, -300.00 on seed(s) 1," in result.stderr
-    refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac", expect_rc=1)
+    refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac", expect_rc=2)
     assert refused.stderr.strip() == (
         "error: --best-setting 'trac': not a method with a swept number (l2init, adamw, adam_lr, trac_lr, trac_eps)"
     )
-    refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac_betas", expect_rc=1)
+    refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac_betas", expect_rc=2)
     assert "not a method with a swept number" in refused.stderr
 
 
@@ -891,7 +891,7 @@ def test_sweep_records_commands_and_refuses_to_reuse_runs_made_with_other_flags(
     # The same grid with other flags after --: the completed run is not taken as one of it.
     other = list(flags)
     other[other.index("--num-tasks") + 1] = "3"
-    refused = tool("sweep.py", *short, "--", *other, expect_rc=1)
+    refused = tool("sweep.py", *short, "--", *other, expect_rc=2)
     assert refused.stderr.count("\n") == 1 and "CartPole-v1/adam/seed1" in refused.stderr
     assert "--rerun-changed" in refused.stderr and read_summary(run_dir)["updates"] == 4
     done = tool("sweep.py", *short, "--rerun-changed", "--", *other)
@@ -951,7 +951,7 @@ def test_sweep_bad_input_fails_at_once(tmp_path):
         (["--methods", "trac", "--", "stray"], "the flags after --: expected a --flag, got 'stray'"),
     ):
         result = tool(
-            "sweep.py", "--script", "ppo_control_lifelong.py", "--envs", "CartPole-v1", "--out", tmp_path, *args, expect_rc=1
+            "sweep.py", "--script", "ppo_control_lifelong.py", "--envs", "CartPole-v1", "--out", tmp_path, *args, expect_rc=2
         )
         assert result.stderr.count("\n") == 1 and result.stderr.startswith("error: ") and message in result.stderr
     result = tool(
@@ -965,7 +965,7 @@ def test_sweep_bad_input_fails_at_once(tmp_path):
         "--out",
         tmp_path,
         "--dry-run",
-        expect_rc=1,
+        expect_rc=2,
     )
     assert "has no --activation" in result.stderr
     assert not os.listdir(tmp_path)
@@ -1043,7 +1043,7 @@ def test_flags_after_the_dashes_that_the_grid_sets_are_refused(tmp_path):
         (["--learning-rate=0.1"], "--learning-rate"),
         (["--resume", tmp_path], "--resume"),
     ):
-        result = tool("sweep.py", *grid, *flags, expect_rc=1)
+        result = tool("sweep.py", *grid, *flags, expect_rc=2)
         assert result.stdout == "" and result.stderr.count("\n") == 1, result.stderr
         assert result.stderr.startswith(f"error: {name} after -- is set by the grid itself (method adam"), result.stderr
     # A flag that the grid leaves alone still goes to every run.
@@ -1065,7 +1065,7 @@ def test_collect_refuses_to_replace_another_copy_of_a_run(tmp_path):
     summary = read_summary(run_dir)
     (run_dir / "summary.json").write_text(json.dumps({**summary, "cumulative_reward": 1.0}))
     write_run(src, "CartPole-v1", ADAM, 2, [1, 2, 3])
-    result = tool("collect.py", src, tmp_path / "dst", expect_rc=1)
+    result = tool("collect.py", src, tmp_path / "dst", expect_rc=2)
     assert result.stdout == "" and result.stderr == (
         f"error: {copy} already holds another copy of a run than {run_dir}: nothing copied; move it away to replace it\n"
     )
@@ -1079,7 +1079,7 @@ def test_collect_refuses_to_replace_another_copy_of_a_run(tmp_path):
 def test_normalized_names_the_env_that_cannot_be_normalized(hand_made_runs, returns, reason):
     for method_args, seed in ((ADAM, 1), (TRAC, 1)):
         write_run(hand_made_runs / "pendulum", "Pendulum-v1", method_args, seed, returns)
-    result = tool("aggregate.py", hand_made_runs, "--normalized", "--methods", "adam,trac", expect_rc=1)
+    result = tool("aggregate.py", hand_made_runs, "--normalized", "--methods", "adam,trac", expect_rc=2)
     # (the notes before it are the hand-made tree's: an incomplete run and a repeated one, left out)
     assert result.stdout == "" and "Traceback" not in result.stderr and "Warning" not in result.stderr
     assert result.stderr.splitlines()[-1] == f"error: Pendulum-v1 cannot be normalized: {reason}", result.stderr
@@ -1210,7 +1210,7 @@ def test_seeds_flag_keeps_only_those_seeds(hand_made_runs):
     assert counts[("CartPole-v1", "crelu")] == 1 and counts[("Acrobot-v1", "adam")] == 1
     out = tool("aggregate.py", hand_made_runs, "--seeds", "3", "--scale", "1", "--decimals", "0").stdout
     assert markdown_rows(out, "### Cumulative reward")[1]["CartPole-v1"][:2] == ["36 (1)", "100 (1)"]  # adam, trac seed 3
-    refused = tool("aggregate.py", hand_made_runs, "--seeds", "x", expect_rc=1)
+    refused = tool("aggregate.py", hand_made_runs, "--seeds", "x", expect_rc=2)
     assert "--seeds 'x': write seeds like 1-5 or 1,3,8" in refused.stderr
 
 
@@ -1299,3 +1299,47 @@ def test_scale_clips_table_counts_steps_updates_and_the_absorbing_reset_by_hand(
     assert (
         row == "| CartPole-v1 | trac | 16.25 ± 16.25 (2) | 1 of 2 | 30.00 ± 30.00 (2) | 1 of 2 (updates 4) | 0.05 [0, 0.1] |"
     ), row
+
+
+def test_empty_methods_and_methods_that_name_a_folder_outside_out_or_set_the_seed_are_refused(tmp_path):
+    for methods, message in (
+        ("", "error: --methods gives no method"),
+        (" , ", "error: --methods gives no method"),
+        ("..=--optimizer trac", "error: custom method '..': its name names its runs' folder"),
+        (".=--optimizer trac", "error: custom method '.': its name names its runs' folder"),
+        ("x=--optimizer adam --seed 4", "error: custom method 'x' sets --seed, which the grid sets itself"),
+        ("x=--env-id Acrobot-v1", "error: custom method 'x' sets --env-id, which the grid sets itself"),
+        ("x=--run-dir /tmp/elsewhere", "error: custom method 'x' sets --run-dir, which the grid sets itself"),
+    ):
+        for name, more in (("sweep.py", []), ("wandb_sweep.py", ["--config", tmp_path / "sweep.yaml"])):
+            grid = ["--script", CONTROL, "--envs", "CartPole-v1", "--methods", methods, "--out", tmp_path / "out", *more]
+            result = tool(name, *grid, expect_rc=2)
+            assert result.stderr.count("\n") == 1 and result.stderr.startswith(message), (name, methods, result.stderr)
+            assert result.stdout == ""
+    # An env or a method's value that names another folder than <out>/<env>/<method>/seed<k> is refused as well.
+    for envs, more in (("..", []), ("/tmp/x", []), ("CartPole-v1", ["--methods", "trac_betas", "--trac-betas", "0.9/../.."])):
+        grid = ["--script", CONTROL, "--envs", envs, *more, "--out", tmp_path / "out", "--dry-run"]
+        result = tool("sweep.py", *grid, expect_rc=2)
+        assert result.stderr.count("\n") == 1 and "its run dir would not be" in result.stderr, (envs, result.stderr)
+    # wandb_run.py takes its custom methods from --define: the same rule.
+    point = ["--script", CONTROL, "--env", "CartPole-v1", "--seed", 1, "--out", tmp_path / "out", "--dry-run"]
+    for flags, message in (
+        (["--method", "..", "--define", '{"..": "--optimizer trac"}'], "error: custom method '..': its name names"),
+        (["--method", "x", "--define", '{"x": "--seed 4"}'], "error: custom method 'x' sets --seed"),
+    ):
+        result = tool("wandb_run.py", *point, *flags, expect_rc=2)
+        assert result.stderr.count("\n") == 1 and result.stderr.startswith(message), (flags, result.stderr)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "sweep.yaml").exists()
+
+
+def test_wandb_run_refuses_a_define_or_extra_that_it_cannot_read_in_one_line(tmp_path):
+    point = ["--script", CONTROL, "--env", "CartPole-v1", "--seed", 1, "--out", tmp_path / "out", "--dry-run"]
+    for flags, message in (
+        (["--method", "trac", "--define", "[1, 2]"], "error: --define must be a JSON object of custom methods"),
+        (["--method", "x", "--define", '{"x": 5}'], "error: --define must be a JSON object of custom methods"),
+        (["--method", "trac", "--extra", "--exp-name 'unbalanced"], 'error: --extra "--exp-name \'unbalanced": No closing'),
+    ):
+        result = tool("wandb_run.py", *point, *flags, expect_rc=2)
+        assert result.stderr.count("\n") == 1 and result.stderr.startswith(message), (flags, result.stderr)
+        assert "Traceback" not in result.stderr
+    assert not (tmp_path / "out").exists()

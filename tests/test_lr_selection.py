@@ -178,4 +178,4 @@ def test_command_line_scale_and_decimals(sweep_runs):
     _, rows = markdown_rows(out, "### Cost")
     assert rows["CartPole-v1"][3] == "1.80"  # hours do not scale
     assert "Numbers: cumulative reward / 6." in out
-    tool("lr_selection.py", sweep_runs, "--scale", "0", expect_rc=1)
+    tool("lr_selection.py", sweep_runs, "--scale", "0", expect_rc=2)
