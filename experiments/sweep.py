@@ -406,7 +406,32 @@ def run_state(run: Run, custom: dict = None) -> tuple:
             return "completed", None
     if os.path.isfile(os.path.join(run.run_dir, "checkpoint.pt")):
         return "resume", None
+    problem = start_over_problem(run.run_dir)
+    if problem:
+        return "conflict", problem
     return "start", None
+
+
+def start_over_problem(run_dir: str):
+    """Why a run dir with no checkpoint.pt may not be started over, or None. The sweep clears a dir only where the
+    script would lose its run too: one whose summary.json says it is not completed (the script's --resume starts it
+    over). A metrics.jsonl or summary.json without a readable summary is a run that nobody can tell apart (a
+    completed run whose summary was lost, say): the script refuses to touch it, and so does the sweep. An empty
+    metrics.jsonl alone (a run killed as it started) holds nothing to lose."""
+    if summary_or_none(run_dir) is not None:
+        return None
+    paths = {name: os.path.join(run_dir, name) for name in ("metrics.jsonl", "summary.json")}
+    found = [
+        name
+        for name, path in paths.items()
+        if os.path.lexists(path) and not (name == "metrics.jsonl" and os.path.isfile(path) and os.path.getsize(path) == 0)
+    ]
+    if found:
+        return (
+            f"{run_dir} holds {' and '.join(found)} but no readable summary.json and no checkpoint.pt: a run that "
+            "cannot be resumed, and that the sweep does not start over"
+        )
+    return None
 
 
 def clear_stale_files(run_dir: str) -> None:
@@ -506,6 +531,11 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
                     continue
                 if state == "start" and os.path.isfile(os.path.join(run.run_dir, "checkpoint.pt")):
                     state = "resume"
+                problem = start_over_problem(run.run_dir) if state == "start" else None
+                if problem:
+                    failed += 1
+                    report("FAILED", run, f" ({problem}: left as it is)")
+                    continue
                 if state in ("start", "changed"):
                     clear_stale_files(run.run_dir)
                     record_command(run)

@@ -32,6 +32,7 @@ from sweep import (
     record_command,
     resolve_script,
     run_state,
+    start_over_problem,
 )
 
 
@@ -87,6 +88,9 @@ def main() -> int:
         lock = lock_run_dir(run.run_dir)
         if lock is None:
             fail(f"{run.run_dir} is in use by another process: left as it is")
+        problem = start_over_problem(run.run_dir)  # what it holds now, under the lock
+        if problem:
+            fail(f"{problem}: left as it is")
         clear_stale_files(run.run_dir)
         record_command(run)
         os.close(lock)

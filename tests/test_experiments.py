@@ -797,10 +797,13 @@ def test_sweep_skips_completed_resumes_interrupted_starts_over_stale(tmp_path):
     rows_before_resume = read_metrics(run_dir[2])
     assert read_summary(run_dir[1])["completed"] is True
     seed1_mtime = os.path.getmtime(os.path.join(run_dir[1], "summary.json"))
-    # Seed 3: what a hard kill before the first checkpoint leaves (no checkpoint.pt).
+    # Seed 3: what a hard kill before the first checkpoint leaves: the summary.json written at the start, no checkpoint.pt.
     os.makedirs(run_dir[3])
     with open(os.path.join(run_dir[3], "metrics.jsonl"), "w") as f:
         f.write('{"update": 1, "task": 0, "episode_return": 99999.0}\n{"upd')
+    with open(os.path.join(run_dir[3], "summary.json"), "w") as f:
+        args = {"env_id": "CartPole-v1", "optimizer": "adam", "seed": 3}
+        json.dump({"script": CONTROL, "completed": False, "updates": 0, "args": args}, f)
 
     plan = tool("sweep.py", *sweep_args(out, "1-3", "--dry-run")).stdout.splitlines()
     assert plan[0] == "# skip CartPole-v1/adam/seed1: completed"
@@ -1343,3 +1346,71 @@ def test_wandb_run_refuses_a_define_or_extra_that_it_cannot_read_in_one_line(tmp
         assert result.stderr.count("\n") == 1 and result.stderr.startswith(message), (flags, result.stderr)
         assert "Traceback" not in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def grid_run(out, seed=1, method="adam"):
+    """The sweep's plan for one run of the short sweep grid (SWEEP_FLAGS after --)."""
+    parameters = dict(sweep.METHOD_PARAMETERS)
+    script = os.path.join(REPO, CONTROL)
+    return sweep.plan_run(sys.executable, script, "CartPole-v1", method, seed, str(out), SWEEP_FLAGS, {}, parameters)
+
+
+def file_bytes(root):
+    return {
+        path: open(path, "rb").read()
+        for path in glob.glob(os.path.join(str(root), "**"), recursive=True)
+        if os.path.isfile(path)
+    }
+
+
+def test_a_sweep_leaves_alone_a_run_that_the_script_would_refuse_to_touch(tmp_path):
+    # A completed --checkpoint-every 0 run of this grid, started by the sweep, whose summary.json was deleted: the
+    # script's --resume refuses it, and the same sweep again used to delete its metrics.jsonl and start it over.
+    out = tmp_path / "sweep"
+    run = grid_run(out)
+    os.makedirs(run.run_dir)
+    sweep.record_command(run)
+    with open(os.path.join(run.run_dir, "metrics.jsonl"), "w") as f:
+        f.writelines(json.dumps({"update": u, "episode_return": 9.0}) + "\n" for u in range(1, SWEEP_UPDATES + 1))
+    before = file_bytes(out)
+    plan = tool("sweep.py", *sweep_args(out, "1", "--dry-run")).stdout
+    assert plan.startswith("# conflict CartPole-v1/adam/seed1: ") and "no readable summary.json" in plan, plan
+    result = tool("sweep.py", *sweep_args(out, "1"), expect_rc=1)
+    assert result.stderr.count("\n") == 1 and result.stderr.startswith(f"error: {run.run_dir} holds metrics.jsonl but")
+    assert "0 to start, 1 in conflict" in result.stdout
+    assert file_bytes(out) == before
+    # The same with a summary.json that cannot be read; a run dir made by hand is no different.
+    with open(os.path.join(run.run_dir, "summary.json"), "w") as f:
+        f.write('{"completed": tr')
+    os.remove(os.path.join(run.run_dir, sweep.COMMAND_FILE))
+    before = file_bytes(out)
+    assert "metrics.jsonl and summary.json but no readable" in tool("sweep.py", *sweep_args(out, "1"), expect_rc=1).stderr
+    point = ["--script", CONTROL, "--env", "CartPole-v1", "--method", "adam", "--seed", 1, "--out", out]
+    result = tool("wandb_run.py", *point, "--extra", shlex.join(SWEEP_FLAGS), expect_rc=2)  # a W&B agent's run: the same
+    assert result.stderr.startswith(f"error: {run.run_dir} holds metrics.jsonl and") and result.stderr.count("\n") == 1
+    assert file_bytes(out) == before
+    # Under the run dir's lock the sweep looks again (the dir may have changed since it planned): still left alone.
+    shutil.rmtree(run.run_dir)
+    os.makedirs(run.run_dir)
+
+    def plant(*args):  # a run's files land between the plan and the start
+        with open(os.path.join(run.run_dir, "metrics.jsonl"), "w") as f:
+            f.write('{"update": 1}\n')
+        return real_lock(*args)
+
+    real_lock, sweep.lock_run_dir = sweep.lock_run_dir, plant
+    try:
+        code = sweep.run_pool([(run, "start")], 1, os.environ, 1, 0)
+    finally:
+        sweep.lock_run_dir = real_lock
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    assert code == 1 and open(os.path.join(run.run_dir, "metrics.jsonl")).read() == '{"update": 1}\n'
+    assert sorted(os.listdir(run.run_dir)) == ["metrics.jsonl"]
+    # An empty metrics.jsonl alone (a run killed as it opened it) holds nothing to lose: that run is started over.
+    with open(os.path.join(run.run_dir, "metrics.jsonl"), "w"):
+        pass
+    assert sweep.run_state(run) == ("start", None)
+    with open(os.path.join(run.run_dir, "metrics.jsonl"), "w") as f:
+        f.write("\n")
+    assert sweep.run_state(run)[0] == "conflict"
