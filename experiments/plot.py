@@ -250,6 +250,21 @@ def plot_bars(groups: dict, envs: list, methods: list, score: str, path: str) ->
 DEFAULT_OUT = "plots"
 
 
+def check_figure_path(path: str) -> None:
+    """Refuse, in one line, to write a figure over anything but a figure that matplotlib wrote (a PNG whose header says
+    so): a folder, or a file that another tool or a person made."""
+    if os.path.isdir(path):
+        fail(f"{path} is a folder, where the figure would go")
+    if os.path.lexists(path):
+        try:
+            with open(path, "rb") as f:
+                head = f.read(256)
+        except OSError as error:
+            fail(f"{path}: cannot read it ({error.strerror or error})")
+        if not head.startswith(b"\x89PNG") or b"Matplotlib" not in head:
+            fail(f"{path} exists and is not a figure that matplotlib wrote: it is left as it is; pick another --out or --name")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("roots", nargs="+", help="folders searched recursively for run dirs")
@@ -269,6 +284,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.smooth < 1:
         fail(f"--smooth must be at least 1, got {args.smooth}")
+    prefix = f"{args.name}-" if args.name else ""
+    for name in ("bars.png",) if args.bars else ("returns.png", "scale.png"):
+        check_figure_path(os.path.join(args.out, prefix + name))
     _, custom = parse_method_specs(args.method)
     runs = [run for run in load_runs(args.roots, args.include_incomplete, custom) if run.rows]
     if not runs:
@@ -276,7 +294,6 @@ def main() -> None:
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
     groups, envs = group_runs(runs), ordered_envs(runs)
     os.makedirs(args.out, exist_ok=True)
-    prefix = f"{args.name}-" if args.name else ""
     if args.bars:
         plot_bars(groups, envs, methods, args.bars, os.path.join(args.out, prefix + "bars.png"))
         print(f"wrote {os.path.join(args.out, prefix + 'bars.png')}")

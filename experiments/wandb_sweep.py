@@ -13,12 +13,29 @@ environment first, or pass --interpreter /path/to/python.
 
 import argparse
 import json
+import os
 import shlex
 import sys
 
 from sweep import REPO_ROOT, add_grid_arguments, check_script_has_flags, fail, parse_grid, plan_run, split_off_extra, suite_of
 
 PROGRAM = "experiments/wandb_run.py"
+HEADER = "# written by: python experiments/wandb_sweep.py"  # the first line of every config this tool writes
+
+
+def check_config_path(path: str) -> None:
+    """Refuse, in one line, a --config that is a folder, or a file that this tool did not write (a run's summary.json,
+    say): it is never written over."""
+    if os.path.isdir(path):
+        fail(f"--config {path} is a folder: name the file to write")
+    if os.path.lexists(path):
+        try:
+            with open(path, "rb") as f:
+                first = f.read(len(HEADER))
+        except OSError as error:
+            fail(f"--config {path}: cannot read it ({error.strerror or error})")
+        if first != HEADER.encode():
+            fail(f"--config {path} exists and was not written by wandb_sweep.py: it is left as it is; name a new file")
 
 
 def sweep_config(script, envs, methods, custom, seeds, out, parameters, extra, project, entity, name, interpreter) -> dict:
@@ -76,6 +93,7 @@ def main() -> int:
     args = parser.parse_args(argv)
     script, envs, methods, custom, seeds, parameters = parse_grid(args)
     check_script_has_flags(script, methods, custom, parameters)
+    check_config_path(args.config)
     names = {
         plan_run("python", script, env, method, 1, args.out, extra, custom, parameters).name
         for env in envs

@@ -1414,3 +1414,34 @@ def test_a_sweep_leaves_alone_a_run_that_the_script_would_refuse_to_touch(tmp_pa
     with open(os.path.join(run.run_dir, "metrics.jsonl"), "w") as f:
         f.write("\n")
     assert sweep.run_state(run)[0] == "conflict"
+
+
+def test_no_tool_writes_over_a_file_it_did_not_make(tmp_path, hand_made_runs):
+    # wandb_sweep.py --config runs/x/summary.json wrote YAML over that run's summary.
+    summary = glob.glob(str(hand_made_runs / "*" / "summary.json"))[0]
+    before = open(summary, "rb").read()
+    sweep_grid = ["--script", CONTROL, "--envs", "CartPole-v1", "--methods", "adam"]
+    result = tool("wandb_sweep.py", *sweep_grid, "--config", summary, expect_rc=2)
+    assert result.stderr == (
+        f"error: --config {summary} exists and was not written by wandb_sweep.py: it is left as it is; name a new file\n"
+    )
+    assert open(summary, "rb").read() == before
+    result = tool("wandb_sweep.py", *sweep_grid, "--config", tmp_path, expect_rc=2)
+    assert result.stderr == f"error: --config {tmp_path} is a folder: name the file to write\n"
+    config = tmp_path / "sweep.yaml"
+    tool("wandb_sweep.py", *sweep_grid, "--config", config)
+    tool("wandb_sweep.py", *sweep_grid, "--seeds", "1-2", "--config", config)  # its own config: rewritten
+    assert "--seeds 1-2" in config.read_text().splitlines()[0]
+
+    # plot.py writes over a figure that matplotlib wrote, never over another file or a folder.
+    figures = tmp_path / "figures"
+    tool("plot.py", hand_made_runs, "--out", figures)
+    tool("plot.py", hand_made_runs, "--out", figures)  # its own figures: redrawn
+    (figures / "returns.png").write_bytes(b"a photo\n")
+    result = tool("plot.py", hand_made_runs, "--out", figures, expect_rc=2)
+    assert result.stderr.startswith(f"error: {figures / 'returns.png'} exists and is not a figure that matplotlib wrote")
+    assert result.stderr.count("\n") == 1
+    assert (figures / "returns.png").read_bytes() == b"a photo\n"
+    (figures / "returns.png").unlink()
+    (figures / "returns.png").mkdir()
+    assert "is a folder, where the figure would go" in tool("plot.py", hand_made_runs, "--out", figures, expect_rc=2).stderr
