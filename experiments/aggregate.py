@@ -652,6 +652,8 @@ def main() -> None:
     args = parser.parse_args()
     if not args.scale > 0:
         fail(f"--scale must be positive, got {args.scale}")
+    if args.decimals < 0:
+        fail(f"--decimals must be at least 0, got {args.decimals}")
     _, custom = parse_method_specs(args.method)
     runs = load_runs(args.roots, args.include_incomplete, custom)
     if args.seeds:

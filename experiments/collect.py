@@ -18,6 +18,7 @@ import io
 import json
 import os
 import sys
+import tempfile
 
 from sweep import SummaryError, fail, read_summary
 
@@ -57,6 +58,27 @@ def plan(src_dir: str, dst_dir: str) -> tuple:
     return ("different" if any(data is not None for data in found) else "copy"), files
 
 
+def unwritable(dst_dir: str, names, checked: dict):
+    """Why the files `names` cannot be written into dst_dir (a file where a folder of its path should be, a read-only
+    disk), or None. It finds out by making and removing an empty folder in the nearest folder that exists;
+    checked caches that answer per folder."""
+    path = os.path.abspath(dst_dir)
+    while not os.path.lexists(path) and os.path.dirname(path) != path:
+        path = os.path.dirname(path)
+    if not os.path.isdir(path):
+        return f"{path} is a file, where {dst_dir} needs a folder"
+    folders = [name for name in names if os.path.isdir(os.path.join(dst_dir, name))]
+    if folders:
+        return f"{os.path.join(dst_dir, folders[0])} is a folder"
+    if path not in checked:
+        try:
+            os.rmdir(tempfile.mkdtemp(prefix=".write-check-", dir=path))
+            checked[path] = None
+        except OSError as error:
+            checked[path] = f"cannot write in {path} ({error.strerror or error})"
+    return checked[path]
+
+
 def write(dst_dir: str, files: dict) -> None:
     os.makedirs(dst_dir, exist_ok=True)
     for name, data in files.items():
@@ -79,6 +101,8 @@ def main() -> int:
     args = parser.parse_args()
     if not os.path.isdir(args.src):
         fail(f"{args.src} is not a folder")
+    if os.path.lexists(args.dst) and not os.path.isdir(args.dst):
+        fail(f"{args.dst} is a file, not a folder")
     counts, plans = {"copied": 0, "unchanged": 0, "already collected": 0, "incomplete": 0}, []
     for path, dirs, files in sorted(os.walk(args.src)):
         dirs.sort()
@@ -92,6 +116,18 @@ def main() -> int:
             f"{different[0][1]} already holds another copy of a run than {different[0][0]}{more}: "
             "nothing copied; move it away to replace it"
         )
+    # Every copy's place is checked before the first is written: a failure halfway would leave part of a sweep copied.
+    checked = {}
+    blocked = [
+        (dst_dir, why)
+        for _, dst_dir, state, files in plans
+        if state == "copy"
+        for why in [unwritable(dst_dir, files, checked)]
+        if why
+    ]
+    if blocked:
+        more = f" (and {len(blocked) - 1} more)" if len(blocked) > 1 else ""
+        fail(f"cannot copy into {blocked[0][0]}: {blocked[0][1]}{more}; nothing copied")
     for src_dir, dst_dir, state, files in plans:
         if state == "copy":
             write(dst_dir, files)

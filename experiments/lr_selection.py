@@ -292,6 +292,8 @@ def main() -> None:
     args = parser.parse_args()
     if not args.scale > 0:
         fail(f"--scale must be positive, got {args.scale}")
+    if args.decimals < 0:
+        fail(f"--decimals must be at least 0, got {args.decimals}")
     data = sweep_of(load_runs(args.roots))
     if not data:
         fail("no env under " + ", ".join(args.roots) + " has both Adam's lr sweep and TRAC")

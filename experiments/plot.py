@@ -34,7 +34,7 @@ from aggregate import (  # noqa: E402
     ordered_envs,
     ordered_methods,
 )
-from sweep import METHOD_PARAMETERS, METHODS, fail, parse_method_specs, swept_parameter  # noqa: E402
+from sweep import METHOD_PARAMETERS, METHODS, fail, parse_method_specs, swept_parameter, writable_folder  # noqa: E402
 
 # A table method has one colour in every figure: its place in the table picks it from a qualitative
 # palette (trac_layernorm black, not a pale trac blue that its band would hide). The table must stay
@@ -293,7 +293,7 @@ def main() -> None:
         fail("no runs to plot under " + ", ".join(args.roots))
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
     groups, envs = group_runs(runs), ordered_envs(runs)
-    os.makedirs(args.out, exist_ok=True)
+    writable_folder(args.out, "--out")
     if args.bars:
         plot_bars(groups, envs, methods, args.bars, os.path.join(args.out, prefix + "bars.png"))
         print(f"wrote {os.path.join(args.out, prefix + 'bars.png')}")

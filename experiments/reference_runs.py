@@ -15,6 +15,8 @@ import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
+from sweep import fail
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TIMING_FIELDS = ("sps", "env_time_s", "inference_time_s", "update_time_s")
 CONTROL = "ppo_control_lifelong.py --env-id CartPole-v1 --num-tasks 2 --updates-per-task 5 --max-episode-steps 50".split()
@@ -79,10 +81,17 @@ if __name__ == "__main__":
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     if args.compare:
+        for folder in args.compare:  # both sets whole, before a line is printed
+            missing = [name for name in RUNS if not os.path.isfile(os.path.join(folder, name, "metrics.jsonl"))]
+            if missing:
+                fail(f"--compare: {folder} lacks {missing[0]}/metrics.jsonl (make it with --out {folder})")
         sys.exit(0 if compare(*args.compare) else 1)
-    if not args.out or os.path.exists(args.out):
-        parser.error("--out must name a dir that does not exist yet")
-    os.makedirs(args.out)
+    if not args.out or os.path.lexists(args.out):
+        fail("--out must name a dir that does not exist yet")
+    try:
+        os.makedirs(args.out)
+    except OSError as error:
+        fail(f"--out {args.out}: cannot make it ({error.strerror or error})")
     with ThreadPoolExecutor(args.workers) as pool:
         for line in pool.map(lambda name: run(name, args.out), RUNS):
             print(line, flush=True)

@@ -22,6 +22,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -515,10 +516,15 @@ def run_pool(todo: list, workers: int, env: dict, total: int, already_done: int)
         nonlocal done, failed, interrupted
         while pending and not interrupts and len(running) < workers:
             run, state = pending.popleft()
-            os.makedirs(run.run_dir, exist_ok=True)
-            # Under the run dir's lock, and with what it holds now (another sweep may have run it since this
-            # one looked): a dir that another process holds is left alone, its files untouched.
-            lock = lock_run_dir(run.run_dir)
+            try:
+                os.makedirs(run.run_dir, exist_ok=True)
+                # Under the run dir's lock, and with what it holds now (another sweep may have run it since this
+                # one looked): a dir that another process holds is left alone, its files untouched.
+                lock = lock_run_dir(run.run_dir)
+            except OSError as error:  # a path through a file, a read-only disk
+                failed += 1
+                report("FAILED", run, f" (cannot make its run dir: {error.strerror or error})")
+                continue
             if lock is None:
                 failed += 1
                 report("FAILED", run, " (its run dir is in use by another process: left as it is)")
@@ -661,6 +667,18 @@ def check_parameters(methods: list, custom: dict, parameters: dict) -> None:
                 fail(f"method {method} needs --{placeholder(flag).replace('_', '-')} (it has no default)")
 
 
+def writable_folder(path: str, flag: str) -> None:
+    """Make the folder `path` (a tool's output) or refuse in one line where it cannot hold files: a file there or on the
+    way, a read-only disk. Only an empty folder is made and removed to find out; no file of anyone's is touched."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        fail(f"{flag} {path} is a file, not a folder")
+    try:
+        os.makedirs(path, exist_ok=True)
+        os.rmdir(tempfile.mkdtemp(prefix=".write-check-", dir=path))
+    except OSError as error:
+        fail(f"{flag} {path}: cannot write there ({error.strerror or error})")
+
+
 def main() -> int:
     argv, extra = split_off_extra(sys.argv[1:])
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -707,10 +725,12 @@ def main() -> int:
                 command = run.resume_command if state == "resume" else run.start_command
                 print(f"{shlex.join(command)}  # {state}")
         return 0
+    todo = [(run, state) for run, state, _ in states if state in ("start", "resume", "changed")]
+    if todo:
+        writable_folder(args.out, "--out")
     for run, state, problem in states:
         if state == "conflict":
             print(f"error: {problem}; move it away or pick another --out", file=sys.stderr)
-    todo = [(run, state) for run, state, _ in states if state in ("start", "resume", "changed")]
     counts = {s: sum(state == s for _, state, _ in states) for s in ("completed", "resume", "start", "conflict", "changed")}
     print(
         f"sweep: {len(runs)} runs: {counts['completed']} completed (skipped), {counts['resume']} to resume, "

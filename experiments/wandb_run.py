@@ -83,7 +83,10 @@ def main() -> int:
     print(f"{state} {run.name}: {shlex.join(command)}", flush=True)
     if args.dry_run:
         return 0
-    os.makedirs(run.run_dir, exist_ok=True)
+    try:
+        os.makedirs(run.run_dir, exist_ok=True)
+    except OSError as error:  # a path through a file, a read-only disk
+        fail(f"cannot make {run.run_dir}: {error.strerror or error}")
     if state == "start":  # under the run's own lock: a dir that another process holds is left as it is
         lock = lock_run_dir(run.run_dir)
         if lock is None:

@@ -116,8 +116,11 @@ def main() -> int:
         name,
         args.interpreter,
     )
-    with open(args.config, "w") as f:
-        f.write(f"# written by: python experiments/wandb_sweep.py {shlex.join(sys.argv[1:])}\n" + to_yaml(config))
+    try:
+        with open(args.config, "w") as f:
+            f.write(f"{HEADER} {shlex.join(sys.argv[1:])}\n" + to_yaml(config))
+    except OSError as error:  # a folder on the way that is a file or cannot be written
+        fail(f"--config {args.config}: cannot write it ({error.strerror or error})")
     runs = len(envs) * len(methods) * len(seeds)
     print(
         f"wrote {args.config}: {runs} runs. Next: wandb sweep {args.config}; then, on each machine, "

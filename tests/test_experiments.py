@@ -18,7 +18,9 @@ import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -1445,3 +1447,84 @@ def test_no_tool_writes_over_a_file_it_did_not_make(tmp_path, hand_made_runs):
     (figures / "returns.png").unlink()
     (figures / "returns.png").mkdir()
     assert "is a folder, where the figure would go" in tool("plot.py", hand_made_runs, "--out", figures, expect_rc=2).stderr
+
+
+@pytest.fixture
+def unwritable_dir(tmp_path):
+    """A folder that exists and takes no new file: a read-only one, or (for root, whom modes do not stop) /sys."""
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        (folder / "probe").mkdir()
+    except OSError:
+        yield folder
+        folder.chmod(0o755)
+        return
+    (folder / "probe").rmdir()
+    folder.chmod(0o755)
+    try:
+        os.rmdir(tempfile.mkdtemp(dir="/sys"))
+    except OSError:
+        yield Path("/sys")
+        return
+    pytest.skip("no folder here refuses new files")
+
+
+def test_output_paths_that_are_files_or_read_only_are_refused_in_one_line(tmp_path, hand_made_runs, unwritable_dir):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine\n")
+    grid = ["--script", CONTROL, "--envs", "CartPole-v1", "--methods", "adam", "--seeds", "1"]
+    for out, message in (
+        (a_file, f"error: --out {a_file} is a file, not a folder"),
+        (a_file / "under", f"error: --out {a_file / 'under'}: cannot write there (Not a directory)"),
+        (unwritable_dir / "sweep", f"error: --out {unwritable_dir / 'sweep'}: cannot write there ("),
+        (unwritable_dir, f"error: --out {unwritable_dir}: cannot write there ("),
+    ):
+        result = tool("sweep.py", *grid, "--out", out, "--", *SWEEP_FLAGS, expect_rc=2)
+        assert result.stderr.count("\n") == 1 and result.stderr.startswith(message), result.stderr
+        assert result.stdout == ""
+        result = tool("plot.py", hand_made_runs, "--out", out, expect_rc=2)
+        assert result.stderr.splitlines()[-1].startswith(message), result.stderr  # after the notes on the runs
+        assert result.stdout == "" and "Traceback" not in result.stderr
+    assert a_file.read_text() == "mine\n"
+
+    # collect.py: into a file, a read-only folder, or a tree where one run's folder is a file: refused before it copies.
+    src = tmp_path / "src"
+    for seed in (1, 2, 3, 4):
+        write_run(src / "CartPole-v1" / "adam", "seed", ADAM, seed, [10] * 6)
+    for dst, message in (
+        (a_file, f"error: {a_file} is a file, not a folder"),
+        (unwritable_dir / "results", "cannot write in"),
+        (unwritable_dir, "cannot write in"),
+    ):
+        result = tool("collect.py", src, dst, expect_rc=2)
+        assert result.stderr.count("\n") == 1 and message in result.stderr and result.stdout == "", result.stderr
+    dst = tmp_path / "dst"
+    blocker = dst / "CartPole-v1" / "adam" / "seed-adam-3"
+    blocker.parent.mkdir(parents=True)
+    blocker.write_text("not a folder\n")
+    result = tool("collect.py", src, dst, expect_rc=2)
+    assert (
+        result.stderr
+        == f"error: cannot copy into {blocker}: {blocker} is a file, where {blocker} needs a folder; nothing copied\n"
+    )
+    assert file_bytes(dst) == {str(blocker): b"not a folder\n"}  # none of the other three copied
+    blocker.unlink()
+    assert "4 completed runs copied" in tool("collect.py", src, dst).stdout
+
+    # wandb_sweep.py --config through a file.
+    sweep_grid = ["--script", CONTROL, "--envs", "CartPole-v1", "--methods", "adam"]
+    result = tool("wandb_sweep.py", *sweep_grid, "--config", a_file / "sweep.yaml", expect_rc=2)
+    assert result.stderr == f"error: --config {a_file / 'sweep.yaml'}: cannot write it (Not a directory)\n"
+
+    # reference_runs.py --compare with a set that is missing.
+    result = tool("reference_runs.py", "--compare", tmp_path / "nowhere", tmp_path, expect_rc=2)
+    assert result.stderr.startswith(f"error: --compare: {tmp_path / 'nowhere'} lacks control-adam/metrics.jsonl")
+    assert result.stdout == "" and result.stderr.count("\n") == 1
+
+
+def test_decimals_below_zero_are_refused_in_one_line(hand_made_runs):
+    for name in ("aggregate.py", "lr_selection.py"):
+        refused = tool(name, hand_made_runs, "--decimals", -1, expect_rc=2)
+        assert refused.stderr == "error: --decimals must be at least 0, got -1\n" and refused.stdout == ""
