@@ -25,9 +25,10 @@ import gzip
 import json
 import math
 import os
+import shlex
 import sys
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import stats
@@ -39,7 +40,9 @@ from sweep import (
     env_label,
     fail,
     method_of,
+    normalized,
     parameter_type,
+    parse_flags,
     parse_method_specs,
     parse_seeds,
     read_summary,
@@ -63,6 +66,7 @@ class Run:
     env: str
     method: str
     seed: int
+    protocol: dict = field(default_factory=dict)  # the run's protocol flags (see protocol_of)
 
     @property
     def completed(self) -> bool:
@@ -145,9 +149,93 @@ def task_mean_returns(rows: list, num_tasks: int) -> list:
     return [float(np.mean(r)) if r else None for r in returns]
 
 
+# Args that say where a run lives or who watches it, and the seed and env: runs that differ in them share a protocol.
+NOT_PROTOCOL = (
+    "seed",
+    "env_id",
+    "games",
+    "cuda",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "checkpoint_every",
+    "run_dir",
+    "resume",
+    "exp_name",
+)
+
+
+def protocol_of(summary: dict, method: str, custom: dict) -> dict:
+    """The run's protocol flags: its saved args but the method's own (the method args, which its name pins, and a
+    custom method's flags) and NOT_PROTOCOL. Two runs are pooled or compared only where these agree."""
+    args = summary.get("args")
+    if not isinstance(args, dict):
+        return {}
+    own = {"optimizer", *arg_defaults(summary["script"])}
+    for name, flags in (custom or {}).items():
+        if method == name or method.startswith(name + "-"):
+            own |= set(parse_flags(shlex.split(flags)))
+    return {arg: value for arg, value in args.items() if arg not in own and arg not in NOT_PROTOCOL}
+
+
+def protocol_differences(protocols: list) -> list:
+    """The flags whose values differ between these protocols (flags that only some of them have are left alone: a
+    script that lacks a flag runs at its default)."""
+    if not protocols:
+        return []
+    shared = set.intersection(*(set(protocol) for protocol in protocols))
+    return sorted(arg for arg in shared if len({normalized(protocol[arg]) for protocol in protocols}) > 1)
+
+
+def flag_text(arg: str) -> str:
+    return "--" + arg.replace("_", "-")
+
+
+def value_text(value) -> str:
+    return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+
+
+def protocol_clash(*cells) -> str:
+    """None if the runs of these cells (lists of runs) share every protocol flag; else a text naming the first flag
+    that differs and its values: "--updates-per-task 40 vs 6"."""
+    protocols = [run.protocol for runs in cells for run in runs]
+    differing = protocol_differences(protocols)
+    if not differing:
+        return None
+    arg = differing[0]
+    values = list(dict.fromkeys(value_text(p[arg]) for p in protocols))
+    more = f" (and {', '.join(map(flag_text, differing[1:]))})" if len(differing) > 1 else ""
+    return f"{flag_text(arg)} {' vs '.join(values)}{more}"
+
+
+def split_mixed_cells(runs: list) -> None:
+    """Runs of one env and method whose protocol flags differ are not pooled: each protocol becomes a cell of its
+    own, `<method> [<flag>=<value>, ...]` after the flags that differ, and a note says so."""
+    cells = {}
+    for run in runs:
+        cells.setdefault((run.env, run.method), []).append(run)
+    for (env, method), members in cells.items():
+        differing = protocol_differences([run.protocol for run in members])
+        if not differing:
+            continue
+        for run in members:
+            run.method = f"{method} [{', '.join(f'{arg}={value_text(run.protocol[arg])}' for arg in differing)}]"
+        names = sorted({run.method for run in members})
+        note(
+            f"note: the {env}/{method} runs differ in {', '.join(map(flag_text, differing))}: not pooled, but "
+            f"cells of their own: {'; '.join(names)}"
+        )
+
+
+def base_method(name: str) -> str:
+    """The method a cell's name stands for: split_mixed_cells' `trac [shift=gravity]` is trac's."""
+    return name.split(" [")[0]
+
+
 def load_runs(roots: list, include_incomplete: bool = False, custom: dict = None) -> list:
     """The runs under the roots, one per (env, method, seed); incomplete ones only if asked. Run dirs
-    that cannot be trusted are left out with a warning (see the module's docstring)."""
+    that cannot be trusted are left out with a warning (see the module's docstring); runs whose protocol
+    flags differ are kept in cells of their own (split_mixed_cells)."""
     runs, incomplete, left_out = [], 0, 0
     for root in roots:
         if not os.path.isdir(root):
@@ -171,14 +259,16 @@ def load_runs(roots: list, include_incomplete: bool = False, custom: dict = None
                 if problem:
                     raise RunFileError(f"{path}: {problem} (two processes writing one run dir leave this)")
                 saved = summary.get("args", summary)
+                method = method_of(saved, summary["script"], custom)
                 run = Run(
                     path,
                     summary,
                     rows,
                     suite_of(summary["script"]),
                     env_label(saved),
-                    method_of(saved, summary["script"], custom),
+                    method,
                     summary["seed"],
+                    protocol_of(summary, method, custom),
                 )
             except (RunFileError, KeyError) as error:  # KeyError: the args lack env_id (or games)
                 reason = f"{path}/summary.json lacks {error}" if isinstance(error, KeyError) else str(error)
@@ -200,6 +290,7 @@ def load_runs(roots: list, include_incomplete: bool = False, custom: dict = None
         )
     if left_out:
         note(f"note: {left_out} run dir(s) left out, named in the warnings above")
+    split_mixed_cells(runs)
     seen, unique = {}, []
     for run in runs:
         key = (run.env, run.method, run.seed)
@@ -234,17 +325,20 @@ def ordered_envs(runs: list) -> list:
 def ordered_methods(runs: list) -> list:
     names = {run.method for run in runs}
     table = list(METHODS)
-    return sorted(names, key=lambda m: (table.index(m) if m in table else len(table), m))
+    return sorted(names, key=lambda m: (table.index(base_method(m)) if base_method(m) in table else len(table), m))
 
 
 def keep_methods(runs: list, spec: str) -> tuple:
     """--methods a,b,c: the runs of those methods only, and the methods in that order (the tables'
-    columns, the plots' legend). Fails in one line naming a method that has no runs."""
+    columns, the plots' legend; a method split by split_mixed_cells gives all its cells). Fails in
+    one line naming a method that has no runs."""
     order = list(dict.fromkeys(m.strip() for m in spec.split(",") if m.strip()))
     found = ordered_methods(runs)
-    missing = [m for m in order if m not in found]
+    cells = {m: [name for name in found if m in (name, base_method(name))] for m in order}
+    missing = [m for m in order if not cells[m]]
     if not order or missing:
         fail(f"--methods {spec!r}: no runs of {', '.join(missing) or 'any method'}; the runs hold {', '.join(found)}")
+    order = list(dict.fromkeys(name for m in order for name in cells[m]))
     return [run for run in runs if run.method in order], order
 
 
@@ -307,6 +401,26 @@ def compare(mine: dict, theirs: dict) -> Comparison:
     return Comparison(test, difference, float(low), float(high), float(result.pvalue), *sizes)
 
 
+# The cell of a pair of methods whose runs differ in a protocol flag: no number, and clashes_note says why.
+NOT_COMPARED = Comparison(None, math.nan, math.nan, math.nan, math.nan, 0, 0, 0)
+
+
+def clash(groups: dict, env: str, a: str, b: str, clashes: dict) -> str:
+    """protocol_clash of the runs of methods a and b in env, also kept in clashes[(env, a, b)]; None if they agree."""
+    found = protocol_clash(groups.get((env, a), []), groups.get((env, b), []))
+    if found:
+        clashes[(env, a, b)] = found
+    return found
+
+
+def clashes_note(clashes: dict) -> str:
+    """The line that says which pairs were not compared, and the flag they differ in ("" if none)."""
+    if not clashes:
+        return ""
+    pairs = "; ".join(f"{env} {a} vs {b}: {why}" for (env, a, b), why in clashes.items())
+    return f" Not compared, since their runs differ in a protocol flag (–): {pairs}."
+
+
 def comparison_note(comparisons: list) -> str:
     """Which of a table's comparisons were paired, on all seeds or fewer, and which were Welch's."""
     made = [c for c in comparisons if c.test]
@@ -361,12 +475,17 @@ def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int,
         return "\n".join(out)
     suites = {run.env: run.suite for run in runs}
     by_seed = cumulative_sums_by_seed(groups, scale)
-    improvement, rows, comparisons = {}, [], []
+    improvement, rows, comparisons, clashes = {}, [], [], {}
     for env in envs:
         mine, base = sums.get((env, ours), []), sums.get((env, baseline), [])
-        if mine and base and np.mean(base) != 0:
+        if mine and base and np.mean(base) != 0 and not clash(groups, env, ours, baseline, clashes):
             improvement[env] = (np.mean(mine) - np.mean(base)) / abs(np.mean(base))
-        row = [compare(by_seed.get((env, ours), {}), by_seed.get((env, m), {})) for m in others]
+        row = [
+            NOT_COMPARED
+            if clash(groups, env, ours, m, clashes)
+            else compare(by_seed.get((env, ours), {}), by_seed.get((env, m), {}))
+            for m in others
+        ]
         comparisons += row
         rows.append([env, f"{improvement[env]:+.1%}" if env in improvement else "–", *(p_text(c.p) for c in row)])
     for suite in dict.fromkeys(suites[env] for env in envs):
@@ -388,7 +507,7 @@ def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int,
         f"Normalized improvement: ({ours} - {baseline}) / |{baseline}|, on the mean cumulative rewards over seeds "
         f"of each env; a suite's number is the mean over its envs (the paper reports normalized improvement per "
         f"suite). p: two-sided, between the per-seed cumulative rewards of {ours} and the other method: a "
-        f"{PAIRING_RULE}. {comparison_note(comparisons)}",
+        f"{PAIRING_RULE}. {comparison_note(comparisons)}" + clashes_note(clashes),
     ]
     return "\n".join(out)
 
@@ -398,12 +517,16 @@ def difference_table(runs: list, groups: dict, methods: list, scale: float, deci
     MIN_COMMON_SEEDS): the mean of the per-seed differences over the seeds both have and the paired t
     interval, or, with fewer than 2 common seeds, the difference of the means and Welch's interval
     (Welch-Satterthwaite degrees of freedom). Each cell says which, and on how many seeds."""
-    others, rows, comparisons = [m for m in methods if m != ours], [], []
+    others, rows, comparisons, clashes = [m for m in methods if m != ours], [], [], {}
     by_seed = cumulative_sums_by_seed(groups, scale)
     for env in ordered_envs(runs):
         row = [env]
         for other in others:
-            c = compare(by_seed.get((env, ours), {}), by_seed.get((env, other), {}))
+            c = (
+                NOT_COMPARED
+                if clash(groups, env, ours, other, clashes)
+                else compare(by_seed.get((env, ours), {}), by_seed.get((env, other), {}))
+            )
             if not c.test:
                 row.append("–")
                 continue
@@ -423,7 +546,7 @@ def difference_table(runs: list, groups: dict, methods: list, scale: float, deci
             '(0.95) ("paired, n seeds of a vs b" where a method\'s other seeds are left out). Otherwise the '
             "difference of the means over all seeds and Welch's interval, scipy.stats.ttest_ind(equal_var="
             'False).confidence_interval(0.95) ("Welch, a vs b"); – where either method has fewer than 2 '
-            f"seeds. The p-values follow the same rule. {comparison_note(comparisons)}",
+            f"seeds. The p-values follow the same rule. {comparison_note(comparisons)}" + clashes_note(clashes),
         ]
     )
 
@@ -551,7 +674,7 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
     Ours: each update's episode_return (carried as in the metric) mapped to [0, 1] by the lowest and
     highest episode_return of any update of any run of that env in the table, then averaged over the
     run's updates; mean ± standard error over seeds, and the p against `ours` (the pairing rule of compare())."""
-    out_rows = []
+    out_rows, clashes = [], {}
     for env in ordered_envs(runs):
         (low, high), scores = normalized_scores(groups, env, methods)
         seeds = {m: [run.seed for run in groups.get((env, m), [])] for m in methods}
@@ -561,7 +684,11 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
                 env,
                 f"{low:.1f} to {high:.1f}",
                 *(cell(scores[m], 3) for m in methods),
-                *(p_text(compare(paired.get(ours, {}), paired[m]).p) for m in methods if m != ours),
+                *(
+                    "–" if clash(groups, env, ours, m, clashes) else p_text(compare(paired.get(ours, {}), paired[m]).p)
+                    for m in methods
+                    if m != ours
+                ),
             ]
         )
     header = ["env", "return range", *methods, *(f"p {ours} vs {m}" for m in methods if m != ours)]
@@ -574,7 +701,7 @@ def normalized_table(runs: list, groups: dict, methods: list, ours: str) -> str:
             "Each update's mean episode return (an update without a finished episode carrying the last), "
             "mapped to [0, 1] by the lowest and highest such return of any update of any run of that env "
             "in this table, then averaged over the run's updates. p: two-sided, on those per-seed scores: a "
-            f"{PAIRING_RULE}.",
+            f"{PAIRING_RULE}." + clashes_note(clashes),
         ]
     )
 
@@ -599,9 +726,10 @@ def best_settings(runs: list, name: str) -> dict:
     if param is None or parameter_type(param) is not float:
         swept = [method for method in METHODS if swept_parameter(method) and parameter_type(swept_parameter(method)) is float]
         fail(f"--best-setting {name!r}: not a method with a swept number ({', '.join(swept)})")
-    rewards = {}
+    rewards, considered = {}, {}
     for run in runs:
         if run.method == name or run.method.startswith(name + "-"):
+            considered.setdefault(run.env, []).append(run)
             value = float(run.summary["args"].get(param, arg_defaults(run.summary["script"])[param]))
             seed = run.summary["args"].get("seed")
             rewards.setdefault(run.env, {}).setdefault(value, {})[seed] = cumulative_reward(run.rows)
@@ -609,6 +737,9 @@ def best_settings(runs: list, name: str) -> dict:
         fail(f"--best-setting {name!r}: no runs of {name}")
     best = {}
     for env, by_value in rewards.items():
+        differ = protocol_clash(considered[env])
+        if differ:
+            fail(f"--best-setting {name!r}: the {env} runs of {name} differ in {differ}: no value can be picked over them")
         seeds = common_seeds(by_value)
         if not seeds:
             fail(f"--best-setting {name!r}: no seed that every value of {env} has")

@@ -35,6 +35,7 @@ from aggregate import (  # noqa: E402
     note,
     ordered_envs,
     p_text,
+    protocol_clash,
 )
 from sweep import arg_defaults, fail  # noqa: E402
 
@@ -51,7 +52,12 @@ def sweep_of(runs: list) -> dict:
             data.setdefault(run.env, {"adam": {}, "trac": {}})["adam"].setdefault(lr, {})[run.seed] = run
         elif run.method == TRAC:
             data.setdefault(run.env, {"adam": {}, "trac": {}})["trac"][run.seed] = run
-    return {env: d for env, d in data.items() if d["adam"] and d["trac"]}
+    data = {env: d for env, d in data.items() if d["adam"] and d["trac"]}
+    for env, d in data.items():  # every lr is scored against TRAC and the other lrs: one protocol for them all
+        differ = protocol_clash([run for by_seed in d["adam"].values() for run in by_seed.values()], d["trac"].values())
+        if differ:
+            fail(f"{env}: the runs of Adam's lr sweep and TRAC differ in {differ}: they cannot be compared")
+    return data
 
 
 def scores(by_seed: dict, scale: float) -> dict:

@@ -20,7 +20,7 @@ import argparse
 import numpy as np
 from scipy import stats
 
-from aggregate import carried_returns, group_runs, load_runs, markdown_table, ordered_envs, scale_stats
+from aggregate import carried_returns, group_runs, load_runs, markdown_table, ordered_envs, protocol_clash, scale_stats
 from sweep import fail, parse_seeds
 
 
@@ -135,6 +135,9 @@ def main() -> None:
             continue
         if any(scale_stats(run) is None for run in other.values()):
             fail(f"{env}: {args.other}'s runs log no scale S")
+        differ = protocol_clash(ours.values(), other.values())
+        if differ:
+            fail(f"{env}: the runs of {args.ours} and {args.other} differ in {differ}: they cannot be compared")
         sections.append(report(env, seed_rows(ours, other, args.scale), args.ours, args.other, args.scale, args.decimals))
     if not sections:
         fail(f"no env has runs of both {args.ours} and {args.other} at a common seed")

@@ -1528,3 +1528,77 @@ def test_decimals_below_zero_are_refused_in_one_line(hand_made_runs):
     for name in ("aggregate.py", "lr_selection.py"):
         refused = tool(name, hand_made_runs, "--decimals", -1, expect_rc=2)
         assert refused.stderr == "error: --decimals must be at least 0, got -1\n" and refused.stdout == ""
+
+
+def test_runs_whose_protocol_flags_differ_are_neither_compared_nor_pooled(tmp_path):
+    # Adam at 6 updates a task against TRAC at 40: the table printed +532% and a p-value for them, without a word.
+    runs = tmp_path / "runs"
+    for seed in (1, 2, 3):
+        write_run(runs, "CartPole-v1", ADAM, seed, [10 + seed] * 12, updates_per_task=6)
+        write_run(runs, "CartPole-v1", TRAC, seed, [60 + seed] * 80, updates_per_task=40)
+        write_run(runs, "CartPole-v1", CRELU, seed, [20 + seed] * 80, updates_per_task=40)
+    result = tool("aggregate.py", runs, "--difference", "--normalized")
+    _, rows = markdown_rows(result.stdout, "### trac against the others")
+    assert rows["CartPole-v1"][:2] == ["–", "–"] and rows["CartPole-v1"][2] != "–"  # adam: none; crelu: a p-value
+    assert (
+        "Not compared, since their runs differ in a protocol flag (–): CartPole-v1 trac vs adam: --updates-per-task 40 vs 6"
+        in (result.stdout)
+    )
+    _, rows = markdown_rows(result.stdout, "### trac minus the others")
+    assert rows["CartPole-v1"][0] == "–" and rows["CartPole-v1"][1].startswith("+")
+    _, rows = markdown_rows(result.stdout, "### Mean normalized reward")
+    assert rows["CartPole-v1"][-2:][0] == "–" and result.stdout.count("Not compared") == 3
+    # The flags that only watch a run (and the seed) are not protocol: runs that differ in them are compared.
+    for run_dir in glob.glob(str(runs / "*adam*")):
+        summary = json.loads(open(os.path.join(run_dir, "summary.json")).read())
+        summary["args"].update(updates_per_task=40, cuda=True, checkpoint_every=7, exp_name="x", run_dir=run_dir)
+        open(os.path.join(run_dir, "summary.json"), "w").write(json.dumps(summary))
+    assert "Not compared" not in tool("aggregate.py", runs).stdout
+
+    # TRAC seeds made with another --shift or --max-episode-steps used to be pooled into one cell.
+    mixed = tmp_path / "mixed"
+    for seed, extra in ((1, {}), (2, {}), (3, {"shift": "gravity"}), (4, {"shift": "gravity", "max_episode_steps": 200})):
+        write_run(mixed, "CartPole-v1", {**TRAC, "shift": "observation", "max_episode_steps": 400, **extra}, seed, [seed] * 6)
+    write_run(mixed, "CartPole-v1", {**ADAM, "shift": "observation", "max_episode_steps": 400}, 1, [5] * 6)
+    result = tool("aggregate.py", mixed, "--methods", "adam,trac")
+    header, rows = markdown_rows(result.stdout, "### Cumulative reward")
+    assert header == [
+        "adam",
+        "trac [max_episode_steps=200, shift=gravity]",
+        "trac [max_episode_steps=400, shift=gravity]",
+        "trac [max_episode_steps=400, shift=observation]",
+    ]
+    assert rows["CartPole-v1"] == ["30.00 (1)", "24.00 (1)", "18.00 (1)", "9.00 ± 3.00 (2)"]
+    assert "note: the CartPole-v1/trac runs differ in --max-episode-steps, --shift: not pooled" in result.stderr
+    assert "### trac against the others" not in result.stdout  # no cell is plain trac: nothing is set against adam
+    # --best-setting picks a value only over runs of one protocol.
+    sweep_dir = tmp_path / "adamw"
+    write_run(sweep_dir, "CartPole-v1", {"optimizer": "adam", "weight_decay": 0.1}, 1, [10] * 6)
+    write_run(sweep_dir, "CartPole-v1", {"optimizer": "adam", "weight_decay": 1.0}, 1, [20] * 12, updates_per_task=6)
+    refused = tool("aggregate.py", sweep_dir, "--best-setting", "adamw", expect_rc=2)
+    assert refused.stderr.splitlines()[-1] == (
+        "error: --best-setting 'adamw': the CartPole-v1 runs of adamw differ in --updates-per-task 3 vs 6: "
+        "no value can be picked over them"
+    ), refused.stderr
+    assert refused.stdout == ""
+    # lr_selection.py scores Adam's lrs against TRAC, reset_split.py sets TRAC against the authors' package: the same rule.
+    lrs = tmp_path / "lrs"
+    for seed in (1, 2):
+        write_run(lrs, "CartPole-v1", ADAM, seed, [10] * 6)
+        write_run(lrs, "CartPole-v1", {"optimizer": "adam", "learning_rate": 1e-3}, seed, [20] * 6)
+        write_run(lrs, "CartPole-v1", TRAC, seed, [30] * 12, updates_per_task=6)
+    refused = tool("lr_selection.py", lrs, expect_rc=2)
+    assert refused.stderr.splitlines()[-1] == (
+        "error: CartPole-v1: the runs of Adam's lr sweep and TRAC differ in --updates-per-task 3 vs 6: they cannot be compared"
+    ), refused.stderr
+    split = tmp_path / "split"
+    for seed in (1, 2):
+        write_run(split, "CartPole-v1", {**TRAC, "max_episode_steps": 400}, seed, [10] * 6, scales=[0.1] * 6)
+        write_run(
+            split, "CartPole-v1", {"optimizer": "trac-official", "max_episode_steps": 200}, seed, [10] * 6, scales=[0.1] * 6
+        )
+    refused = tool("reset_split.py", split, expect_rc=2)
+    assert refused.stderr.splitlines()[-1] == (
+        "error: CartPole-v1: the runs of trac and trac_official differ in --max-episode-steps 400 vs 200: they cannot be "
+        "compared"
+    ), refused.stderr
