@@ -50,7 +50,7 @@ from sweep import (
     swept_parameter,
 )
 
-SUITE_ORDER = ("control", "procgen", "atari")
+SUITE_ORDER = ("control", "procgen", "atari", "minatar")
 
 
 def note(message: str) -> None:

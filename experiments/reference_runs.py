@@ -1,4 +1,4 @@
-"""Tiny runs of every mode of the three scripts, to check that a change for readers moves no number.
+"""Tiny runs of every mode of the four scripts, to check that a change for readers moves no number.
 
     python experiments/reference_runs.py --out /tmp/before        # at the previous commit
     python experiments/reference_runs.py --out /tmp/after         # at the new one
@@ -27,6 +27,10 @@ ATARI = (
     "ppo_atari_lifelong.py --games UpNDown,Galaxian --num-tasks 2 --num-envs 2 --num-steps 16 --num-minibatches 2 "
     "--update-epochs 1 --steps-per-task 96 --max-episode-frames 64"
 ).split()
+MINATAR = (
+    "ppo_minatar_lifelong.py --games Breakout,SpaceInvaders --num-tasks 2 --num-envs 2 --num-steps 16 --num-minibatches 2 "
+    "--steps-per-task 96"
+).split()
 RUNS = {
     "control-adam": CONTROL + ["--optimizer", "adam"],
     "control-trac": CONTROL + ["--optimizer", "trac"],
@@ -40,6 +44,8 @@ RUNS = {
     "procgen-trac": PROCGEN + ["--optimizer", "trac"],
     "atari-adam": ATARI + ["--optimizer", "adam"],
     "atari-trac": ATARI + ["--optimizer", "trac"],
+    "minatar-adam": MINATAR + ["--optimizer", "adam"],
+    "minatar-trac": MINATAR + ["--optimizer", "trac"],
 }
 
 

@@ -8,7 +8,8 @@ Each run writes the run dir <out>/<env>/<method>/seed<k> and its terminal output
 Running the same command again skips the runs whose summary.json says completed, resumes those
 with a checkpoint.pt (--resume) and starts the others over, so it finishes an interrupted sweep.
 Ctrl-C stops every run after its current update (each saves a checkpoint); Ctrl-C again stops them
-at once. For Atari the env axis is --games (atari6,atari9; write a game list as Qbert+Bowling).
+at once. For Atari and MinAtar the env axis is --games (Atari: atari6,atari9 or Qbert+Bowling,
+MinAtar: Breakout+SpaceInvaders; `+` stands for the commas of a game list).
 
 The method table and method_of() below are also how aggregate.py, plot.py and wandb_run.py name
 methods: a run dir's name and the table's column come from the same function.
@@ -88,7 +89,10 @@ SUITE_ARG_DEFAULTS = {
     "control": {"learning_rate": 0.01},
     "procgen": {"learning_rate": 1e-3},
     "atari": {"learning_rate": 1e-3},
+    "minatar": {"learning_rate": 1e-3},
 }
+# The suites whose task axis is --games (a list of games, one a task), not --env-id.
+GAMES_SUITES = ("atari", "minatar")
 
 
 def arg_defaults(script: str) -> dict:
@@ -214,7 +218,7 @@ def method_of(run_args: dict, script: str, custom: dict = None) -> str:
 
 
 def env_label(run_args: dict) -> str:
-    """The env axis value of a run: env_id, or for Atari its --games with `+` for commas."""
+    """The env axis value of a run: env_id, or for Atari and MinAtar its --games with `+` for commas."""
     if "games" in run_args:
         return str(run_args["games"]).replace(",", "+")
     return str(run_args["env_id"])
@@ -302,8 +306,8 @@ class Run:
 
 def plan_run(python, script, env, method, seed, out, extra, custom, parameters) -> Run:
     flags = fill_placeholders(custom[method] if method in custom else METHODS[method], parameters)
-    atari = suite_of(script) == "atari"
-    env_flag_value = env.replace("+", ",") if atari else env
+    games = suite_of(script) in GAMES_SUITES
+    env_flag_value = env.replace("+", ",") if games else env
     # The flags after "--" come last, so they win, as in the script: a method arg among them (an
     # --learning-rate) names the run as its summary.json will.
     try:
@@ -319,7 +323,7 @@ def plan_run(python, script, env, method, seed, out, extra, custom, parameters) 
             f"--{clash[0].replace('_', '-')} after -- is set by the grid itself (method {method} sets "
             f"{shlex.join(flags) or 'no flag'}; --envs, --seeds and --out set the env, seed and run dir): drop it"
         )
-    label_args = {**parse_flags(flags), **extra_args, ("games" if atari else "env_id"): env_flag_value}
+    label_args = {**parse_flags(flags), **extra_args, ("games" if games else "env_id"): env_flag_value}
     method_name = method_of(label_args, script, custom)
     name = f"{env_label(label_args)}/{method_name}/seed{seed}"
     if any(part in ("", ".", "..") for part in name.split("/")):  # an env `..` or `/x`, a --trac-betas `0.9/../..`
@@ -328,7 +332,7 @@ def plan_run(python, script, env, method, seed, out, extra, custom, parameters) 
     start = [
         python,
         script,
-        "--games" if atari else "--env-id",
+        "--games" if games else "--env-id",
         env_flag_value,
         *flags,
         "--seed",
@@ -618,10 +622,16 @@ def split_off_extra(argv: list) -> tuple:
 def add_grid_arguments(parser: argparse.ArgumentParser, out_help: str) -> None:
     """The flags that define a grid, shared with wandb_sweep.py."""
     parser.add_argument(
-        "--script", required=True, help="ppo_control_lifelong.py, ppo_procgen_lifelong.py or ppo_atari_lifelong.py"
+        "--script",
+        required=True,
+        help="ppo_control_lifelong.py, ppo_procgen_lifelong.py, ppo_atari_lifelong.py or ppo_minatar_lifelong.py",
     )
     parser.add_argument(
-        "--envs", "--games", dest="envs", required=True, help="comma-separated env ids (Atari: game sets or Game+Game lists)"
+        "--envs",
+        "--games",
+        dest="envs",
+        required=True,
+        help="comma-separated env ids (Atari: game sets or Game+Game lists; MinAtar: Game+Game lists)",
     )
     parser.add_argument(
         "--methods",

@@ -39,7 +39,7 @@ from sweep import (
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--script", required=True)
-    parser.add_argument("--env", required=True, help="env id; for Atari the --games value (Game+Game for a list)")
+    parser.add_argument("--env", required=True, help="env id; for Atari and MinAtar the --games value (Game+Game for a list)")
     parser.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)} or a name in --define")
     parser.add_argument("--seed", type=int, required=True)
     parser.add_argument("--out", default="runs/sweep")

@@ -1602,3 +1602,72 @@ def test_runs_whose_protocol_flags_differ_are_neither_compared_nor_pooled(tmp_pa
         "error: CartPole-v1: the runs of trac and trac_official differ in --max-episode-steps 400 vs 200: they cannot be "
         "compared"
     ), refused.stderr
+
+
+MINATAR = "ppo_minatar_lifelong.py"
+MINATAR_TINY = "--num-tasks 2 --num-envs 2 --num-steps 32 --num-minibatches 2 --steps-per-task 192 --no-cuda".split()
+
+
+def test_a_minatar_sweep_runs_on_its_games_axis_and_aggregates_as_a_suite_of_its_own(tmp_path):
+    out = tmp_path / "minatar"
+    grid = ["--script", MINATAR, "--games", "Breakout+SpaceInvaders", "--seeds", "1", "--out", out]
+    # Its task axis is --games, as Atari's; its suite's lr default is 1e-3, so adam_lr at 0.01 is a method of its own.
+    plan = tool("sweep.py", *grid, "--methods", "adam,trac,adam_lr", "--learning-rate", 0.01, "--dry-run", "--", *MINATAR_TINY)
+    run_dir = out / "Breakout+SpaceInvaders"
+    assert plan.stdout.splitlines() == [
+        shlex.join(
+            [
+                sys.executable,
+                MINATAR,
+                "--games",
+                "Breakout,SpaceInvaders",
+                *flags,
+                "--seed",
+                "1",
+                "--run-dir",
+                str(run_dir / name),
+            ]
+            + MINATAR_TINY
+        )
+        + "  # start"
+        for flags, name in (
+            (["--optimizer", "adam"], "adam/seed1"),
+            (["--optimizer", "trac"], "trac/seed1"),
+            (["--optimizer", "adam", "--learning-rate", "0.01"], "adam_lr-0.01/seed1"),
+        )
+    ]
+    refused = tool("sweep.py", *grid, "--methods", "adam,adam_lr", "--learning-rate", 1e-3, "--dry-run", expect_rc=2)
+    assert refused.stderr == "error: two methods of the grid have the same flags; drop one\n"  # adam_lr-0.001 is adam
+
+    # Real runs: their run dirs are the ones planned, and the same sweep again skips them.
+    tool("sweep.py", *grid, "--methods", "adam,trac", "--workers", 2, "--", *MINATAR_TINY)
+    summary = read_summary(run_dir / "trac" / "seed1")
+    assert (
+        summary["script"] == MINATAR and summary["completed"] is True and summary["args"]["games"] == "Breakout,SpaceInvaders"
+    )
+    again = tool("sweep.py", *grid, "--methods", "adam,trac", "--dry-run", "--", *MINATAR_TINY).stdout.splitlines()
+    assert again == [
+        "# skip Breakout+SpaceInvaders/adam/seed1: completed",
+        "# skip Breakout+SpaceInvaders/trac/seed1: completed",
+    ]
+
+    # aggregate.py: the runs are an env of the minatar suite, after control's; a run at lr 0.01 is adam_lr-0.01, not adam.
+    shutil.copytree(run_dir / "adam" / "seed1", tmp_path / "lr" / "seed1")
+    at_lr = read_summary(tmp_path / "lr" / "seed1")
+    at_lr["args"]["learning_rate"] = 0.01
+    (tmp_path / "lr" / "seed1" / "summary.json").write_text(json.dumps(at_lr))
+    for method_args in (ADAM, TRAC):
+        write_run(tmp_path / "control", "CartPole-v1", method_args, 1, [10] * 6)
+    result = tool("aggregate.py", tmp_path / "control", out, tmp_path / "lr", "--scale", 1, "--decimals", 2)
+    header, rows = markdown_rows(result.stdout, "### Cumulative reward")
+    assert header == ["adam", "trac", "adam_lr-0.01"] and list(rows) == ["CartPole-v1", "Breakout+SpaceInvaders"]
+    adam_sum, trac_sum = read_summary(run_dir / "adam" / "seed1")["cumulative_reward"], summary["cumulative_reward"]
+    # (the run at lr 0.01 is a copy of adam's, its sum too)
+    assert rows["Breakout+SpaceInvaders"] == [f"{adam_sum:.2f} (1)", f"{trac_sum:.2f} (1)", f"{adam_sum:.2f} (1)"]
+    _, rows = markdown_rows(result.stdout, "### trac against the others")
+    assert list(rows) == [
+        "CartPole-v1",
+        "Breakout+SpaceInvaders",
+        "**control** (mean over 1 env)",
+        "**minatar** (mean over 1 env)",
+    ]
