@@ -3,6 +3,7 @@
     python experiments/aggregate.py runs/sweep --scale 1e5 [--per-task] [--include-incomplete] \
         [--methods adam,trac,crelu] [--difference]
     python experiments/aggregate.py runs/sweep --best-setting adamw    # "<env> <weight decay>" lines
+    python experiments/aggregate.py runs/sweep --metric dormant_fraction --metric grad_norm    # any per-update field
 
 Every folder under the roots that holds summary.json and metrics.jsonl (or metrics.jsonl.gz, as
 results/ keeps them) is a run. Its env and method come from the args it saved (sweep.py's
@@ -602,6 +603,55 @@ def scale_stats(run: Run) -> dict:
     return {"clipped_share": clipped, "zero_share": sum(at_zero) / len(rows), "stuck_from": stuck_from, "median": median}
 
 
+def is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def numeric_fields(runs: list) -> list:
+    """The fields that some metrics row of these runs holds as a number: what --metric can read."""
+    return sorted({name for run in runs for row in run.rows for name, value in row.items() if is_number(value)})
+
+
+def check_metrics(runs: list, metrics: list) -> None:
+    """Refuse, in one line naming the fields there are, a --metric that no metrics row of these runs holds as a number."""
+    available = numeric_fields(runs)
+    missing = [metric for metric in metrics if metric not in available]
+    if missing:
+        fail(f"--metric {missing[0]!r}: no metrics row of these runs holds it as a number; they hold {', '.join(available)}")
+
+
+def metric_values(run: Run, metric: str) -> np.ndarray:
+    """A field per update of a run, NaN where a row has no number for it (a null: S with adam, before a warm start)."""
+    return np.array([row[metric] if is_number(row.get(metric)) else np.nan for row in run.rows], dtype=float)
+
+
+def metric_table(runs: list, groups: dict, methods: list, metric: str) -> str:
+    """One row per env: each run's mean of the field `metric` over its updates that hold it, then mean ± standard
+    error over those runs (– where no run of the method holds it)."""
+    rows = []
+    for env in ordered_envs(runs):
+        row = [env]
+        for method in methods:
+            curves = [metric_values(run, metric) for run in groups.get((env, method), [])]
+            means = [float(np.mean(curve[~np.isnan(curve)])) for curve in curves if not np.isnan(curve).all()]
+            if not means:
+                row.append("–")
+                continue
+            mean, se = mean_se(means)
+            row.append(f"{mean:.4g}" + ("" if math.isnan(se) else f" ± {se:.2g}") + f" ({len(means)})")
+        rows.append(row)
+    return "\n".join(
+        [
+            f"### {metric}: mean over a run's updates, mean ± standard error over seeds (number of seeds)",
+            "",
+            markdown_table(["env", *methods], rows),
+            "",
+            f"Each run's {metric} averaged over the updates whose metrics row holds it as a number (nulls left out), "
+            "then over the runs of the method that hold it.",
+        ]
+    )
+
+
 def scale_clips_table(runs: list, groups: dict, methods: list) -> str:
     """One row per env and method that logs S: how often and how long it sat at 0 (– where no run logs scale_clips)."""
     rows = []
@@ -776,6 +826,14 @@ def main() -> None:
         "--scale-clips", action="store_true", help="also print how often and how long TRAC's S sat at 0 (scale_clips)"
     )
     parser.add_argument(
+        "--metric",
+        action="append",
+        default=[],
+        metavar="FIELD",
+        help="also print this per-update field of metrics.jsonl (dormant_fraction, grad_norm, ...: any numeric one), "
+        "its mean over each run's updates (repeatable)",
+    )
+    parser.add_argument(
         "--best-setting",
         metavar="METHOD",
         help="print only '<env> <value>' lines: the best value of METHOD's swept parameter per env",
@@ -803,6 +861,7 @@ def main() -> None:
             )
         return
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
+    check_metrics(runs, args.metric)
     groups = group_runs(runs)
     normalized = normalized_table(runs, groups, methods, args.ours) if args.normalized else None  # may refuse: first
     print(table1(runs, groups, methods, args.scale, args.decimals, args.ours, args.baseline))
@@ -814,6 +873,8 @@ def main() -> None:
         print("\n" + per_task_tables(runs, groups, methods, args.decimals))
     if args.scale_clips:
         print("\n" + scale_clips_table(runs, groups, methods))
+    for metric in dict.fromkeys(args.metric):
+        print("\n" + metric_table(runs, groups, methods, metric))
 
 
 if __name__ == "__main__":

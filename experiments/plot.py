@@ -4,9 +4,11 @@ each method's score per env.
 
     python experiments/plot.py runs/sweep --out plots --smooth 10 [--methods adam,trac] [--name adam-trac]
     python experiments/plot.py runs/sweep --out plots --bars normalized --methods trac,mechanic
+    python experiments/plot.py runs/sweep --out plots --metric dormant_fraction --metric grad_norm
 
-Writes <out>/<name>returns.png and, when some run logged a scale, <out>/<name>scale.png; with
---bars, <out>/<name>bars.png only. Runs are found and grouped as aggregate.py does. An update with
+Writes <out>/<name>returns.png and, when some run logged a scale, <out>/<name>scale.png, and for each
+--metric FIELD (any numeric field of the metrics rows) <out>/<name>metric-FIELD.png; with --bars,
+<out>/<name>bars.png only. Runs are found and grouped as aggregate.py does. An update with
 no finished episode carries the last return, as the metric does; each run is smoothed (trailing
 moving average) before the mean over seeds. A method of sweep.py's table has the same colour in
 every figure; no two methods of one figure share a colour, except in a bar chart, where a swept
@@ -17,6 +19,7 @@ under each bar. The legend's and the bars' "n=" is the number of seeds.
 import argparse
 import math
 import os
+import re
 
 import matplotlib
 
@@ -26,10 +29,12 @@ import numpy as np  # noqa: E402
 
 from aggregate import (  # noqa: E402
     carried_returns,
+    check_metrics,
     cumulative_reward,
     group_runs,
     keep_methods,
     load_runs,
+    metric_values,
     normalized_scores,
     ordered_envs,
     ordered_methods,
@@ -211,6 +216,27 @@ def plot_scale(groups: dict, envs: list, methods: list, path: str) -> bool:
     return plotted
 
 
+def plot_metric(groups: dict, envs: list, methods: list, metric: str, path: str) -> None:
+    """A field of the metrics rows per update (dormant_fraction, grad_norm, ...), mean ± SE over the seeds that hold it,
+    not smoothed; a method none of whose runs holds it has no line."""
+    figure, axes = panels(len(envs), f"{metric} per update, mean ± SE over seeds")
+    for ax, env in zip(axes, envs):
+        for method in [m for m in methods if (env, m) in groups]:
+            curves = [metric_values(run, metric) for run in groups[(env, method)]]
+            if all(np.isnan(curve).all() for curve in curves):
+                continue
+            mean, se = mean_and_se(curves)  # NaN where no seed holds it
+            updates = np.arange(1, len(mean) + 1)
+            colour = method_colour(method, methods)
+            ax.plot(updates, mean, label=method, linewidth=1.2, color=colour)
+            ax.fill_between(updates, mean - se, mean + se, color=colour, alpha=0.25, linewidth=0)
+        if ax.lines:
+            draw_task_boundaries(ax, groups, env, methods)
+        ax.set(title=env, xlabel="update", ylabel=metric)
+    save_with_legend(figure, axes, envs, methods, groups, path)
+    plt.close(figure)
+
+
 def plot_bars(groups: dict, envs: list, methods: list, score: str, path: str) -> None:
     """One bar per method and env: the mean over seeds of the cumulative reward or of the mean
     normalized reward (aggregate.py --normalized), with the standard error as error bar."""
@@ -281,17 +307,33 @@ def main() -> None:
     parser.add_argument("--methods", help="only these methods, in this order: adam,trac,l2init-5,...")
     parser.add_argument("--name", default="", help="prefix of the files' names, for one figure per claim")
     parser.add_argument("--bars", choices=("cumulative", "normalized"), help="a bar chart of this score instead")
+    parser.add_argument(
+        "--metric",
+        action="append",
+        default=[],
+        metavar="FIELD",
+        help="also draw this per-update field of metrics.jsonl (dormant_fraction, grad_norm, ...: any numeric one) in "
+        "metric-FIELD.png (repeatable)",
+    )
     args = parser.parse_args()
     if args.smooth < 1:
         fail(f"--smooth must be at least 1, got {args.smooth}")
+    if args.metric and args.bars:
+        fail("--metric draws a field per update; it cannot go with --bars")
+    metrics = list(dict.fromkeys(args.metric))
+    for metric in metrics:
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", metric):
+            fail(f"--metric {metric!r}: a field named by letters, digits, '_', '.' and '-' only (it names the figure's file)")
     prefix = f"{args.name}-" if args.name else ""
-    for name in ("bars.png",) if args.bars else ("returns.png", "scale.png"):
+    figures = ("bars.png",) if args.bars else ("returns.png", "scale.png", *(f"metric-{metric}.png" for metric in metrics))
+    for name in figures:
         check_figure_path(os.path.join(args.out, prefix + name))
     _, custom = parse_method_specs(args.method)
     runs = [run for run in load_runs(args.roots, args.include_incomplete, custom) if run.rows]
     if not runs:
         fail("no runs to plot under " + ", ".join(args.roots))
     runs, methods = keep_methods(runs, args.methods) if args.methods else (runs, ordered_methods(runs))
+    check_metrics(runs, metrics)
     groups, envs = group_runs(runs), ordered_envs(runs)
     writable_folder(args.out, "--out")
     if args.bars:
@@ -304,6 +346,9 @@ def main() -> None:
         print(f"wrote {os.path.join(args.out, prefix + 'scale.png')}")
     else:
         print(f"no run logged a scale (no trac runs): no {prefix}scale.png")
+    for metric in metrics:
+        plot_metric(groups, envs, methods, metric, os.path.join(args.out, f"{prefix}metric-{metric}.png"))
+        print(f"wrote {os.path.join(args.out, f'{prefix}metric-{metric}.png')}")
 
 
 if __name__ == "__main__":

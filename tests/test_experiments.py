@@ -57,8 +57,9 @@ def tool(name, *args, expect_rc=0, timeout=300):
 # ---------------------------------------------------------------- hand-made run dirs
 
 
-def write_run(root, env, method_args, seed, returns, updates_per_task=3, completed=True, scales=None):
-    """A run dir as the control script writes it, with the given episode_return per update."""
+def write_run(root, env, method_args, seed, returns, updates_per_task=3, completed=True, scales=None, fields=None):
+    """A run dir as the control script writes it, with the given episode_return per update (and each of `fields`,
+    {name: a value per update}, in the rows)."""
     run_dir = os.path.join(str(root), f"{env}-{'-'.join(map(str, method_args.values()))}-{seed}")
     os.makedirs(run_dir)
     num_tasks = math.ceil(len(returns) / updates_per_task) if completed else 2
@@ -74,6 +75,7 @@ def write_run(root, env, method_args, seed, returns, updates_per_task=3, complet
                         "episodes": int(episode_return is not None),
                         "scale": None if scales is None else scales[i],
                         "sps": 100,
+                        **{name: values[i] for name, values in (fields or {}).items()},
                     }
                 )
                 + "\n"
@@ -1671,3 +1673,45 @@ def test_a_minatar_sweep_runs_on_its_games_axis_and_aggregates_as_a_suite_of_its
         "**control** (mean over 1 env)",
         "**minatar** (mean over 1 env)",
     ]
+
+
+def test_metric_reads_any_numeric_field_of_the_rows_and_names_those_there_are_when_absent(tmp_path, monkeypatch):
+    # The diagnostics of issue 58 (dormant_fraction_actor, grad_norm, ...) are read as scale is: per update, nulls left out.
+    runs = tmp_path / "runs"
+    for seed in (1, 2):
+        dormant = [0.1 * seed] * 3 + [0.3 * seed] * 3  # a run's mean: 0.2 at seed 1, 0.4 at seed 2
+        fields = {"dormant_fraction_actor": dormant, "grad_norm": [1.0, None, 3.0, 3.0, 3.0, 3.0], "game": ["Breakout"] * 6}
+        write_run(runs, "CartPole-v1", ADAM, seed, [10] * 6, fields=fields)
+        write_run(runs, "CartPole-v1", TRAC, seed, [20] * 6, fields={"grad_norm": [2.0] * 6})
+    result = tool("aggregate.py", runs, "--metric", "dormant_fraction_actor", "--metric", "grad_norm")
+    header, rows = markdown_rows(result.stdout, "### dormant_fraction_actor: mean over a run's updates")
+    # adam: the seeds' means 0.2 and 0.4, standard error 0.1; trac's runs do not log it.
+    assert header == ["adam", "trac"] and rows["CartPole-v1"] == ["0.3 ± 0.1 (2)", "–"]
+    _, rows = markdown_rows(result.stdout, "### grad_norm: mean over a run's updates")
+    assert rows["CartPole-v1"] == ["2.6 ± 0 (2)", "2 ± 0 (2)"]  # (1 + 3 * 4) / 5: the null is left out
+    # A field that no row holds as a number (absent, or text like MinAtar's game) is refused, naming those there are.
+    there = "dormant_fraction_actor, episode_return, episodes, global_step, grad_norm, sps, task, update"
+    for metric in ("feature_rank", "game"):
+        for name, more in (("aggregate.py", []), ("plot.py", ["--out", tmp_path / "plots"])):
+            refused = tool(name, runs, "--metric", metric, *more, expect_rc=2)
+            assert refused.stderr == (
+                f"error: --metric {metric!r}: no metrics row of these runs holds it as a number; they hold {there}\n"
+            ), refused.stderr
+            assert refused.stdout == ""
+    assert not (tmp_path / "plots").exists()
+
+    # plot.py: one figure per --metric, each method's mean ± SE over seeds per update.
+    result = tool("plot.py", runs, "--out", tmp_path / "plots", "--metric", "dormant_fraction_actor", "--metric", "grad_norm")
+    for metric in ("dormant_fraction_actor", "grad_norm"):
+        path = tmp_path / "plots" / f"metric-{metric}.png"
+        assert path.read_bytes()[:4] == b"\x89PNG" and f"wrote {path}" in result.stdout
+    figures = []
+    monkeypatch.setattr(plot.plt, "close", figures.append)  # keep the figure to look at
+    loaded = aggregate.load_runs([str(runs)])
+    plot.plot_metric(aggregate.group_runs(loaded), ["CartPole-v1"], ["adam", "trac"], "grad_norm", str(tmp_path / "g.png"))
+    (figure,) = figures
+    lines = {line.get_label(): line.get_ydata() for line in figure.axes[0].get_lines() if line.get_label() in ("adam", "trac")}
+    assert np.array_equal(lines["adam"], [1.0, np.nan, 3.0, 3.0, 3.0, 3.0], equal_nan=True)
+    assert lines["trac"].tolist() == [2.0] * 6
+    refused = tool("plot.py", runs, "--metric", "grad_norm", "--bars", "cumulative", expect_rc=2)
+    assert refused.stderr == "error: --metric draws a field per update; it cannot go with --bars\n"
