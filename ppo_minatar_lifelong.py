@@ -57,11 +57,12 @@ class Args:
 
     # Lifelong schedule
     games: str = "Asterix,Breakout,Freeway,Seaquest,SpaceInvaders"
-    """the games in order (MinAtar's five in its own order), comma-separated; task k plays game k, cycling"""
+    """the games in order, comma-separated, or minatar5 (the five in MinAtar's order); task k plays game k, cycling"""
     num_tasks: int = 10
     """the number of tasks (pieces of the lifelong schedule); 10: each of the five games twice"""
-    steps_per_task: int = 1_000_000
-    """environment steps per task (all envs together); a remainder smaller than one batch is not played"""
+    steps_per_task: int = 500_000
+    """environment steps per task (all envs together; 500k: 250 updates, in which Adam alone learns every game, from the
+    pilot on results/minatar); a remainder smaller than one batch is not played"""
     channel_layout: Literal["shared", "disjoint"] = "shared"
     """shared: a game's channel c goes to input slot c (10 slots; games overlap, as Atari games share RGB); disjoint:
     each game has slots of its own (31)"""
@@ -139,6 +140,8 @@ def parse_betas(text: str) -> tuple:
 
 def resolve_games(spec: str) -> tuple:
     """--games as MinAtar's module names ("SpaceInvaders", "space_invaders" and "spaceinvaders" all name one game)."""
+    if spec.strip() == "minatar5":  # the default's games, by a name a run dir can carry
+        return tuple(GAME_CHANNELS)
     by_key = {game.replace("_", ""): game for game in GAME_CHANNELS}
     names = [name.strip() for name in spec.split(",") if name.strip()]
     if not names:

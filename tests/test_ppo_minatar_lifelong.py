@@ -103,6 +103,7 @@ def test_bad_input_fails_fast_with_one_line(tmp_path, flags, must_mention):
 def test_games_are_named_either_way_and_channels_go_to_fixed_slots():
     assert script.resolve_games("SpaceInvaders,space_invaders, breakout") == ("space_invaders",) * 2 + ("breakout",)
     assert script.resolve_games(script.Args.games) == tuple(script.GAME_CHANNELS)  # the five, in MinAtar's order
+    assert script.resolve_games("minatar5") == tuple(script.GAME_CHANNELS)  # the same, by a sweep's env name
     # shared: channel c of every game in slot c, 10 slots (Seaquest's 10 channels); disjoint: a block each, 31 slots.
     assert script.input_channels("shared") == 10 and script.input_channels("disjoint") == 4 + 4 + 7 + 10 + 6
     assert script.channel_slots("freeway", "shared") == list(range(7))
