@@ -4,7 +4,8 @@
     python experiments/reference_runs.py --out /tmp/after         # at the new one
     python experiments/reference_runs.py --compare /tmp/before /tmp/after
 
---compare prints one line per run (SAME, or the first row and field that differ) and exits 1 if any differs.
+--compare prints one line per run (SAME, or the first row and field that differ) and exits 1 if any differs. A field
+that only the new runs have (a new diagnostic) is named after SAME, not counted as a difference.
 Timing fields (sps and the per-phase seconds) are left out: they differ between two runs of one seed.
 """
 
@@ -68,15 +69,17 @@ def untimed_rows(run_dir: str) -> list:
 
 
 def compare(before: str, after: str) -> bool:
+    """Every field of BEFORE's rows must be in AFTER's with the same value; fields only AFTER has are new ones, named."""
     same = True
     for name in RUNS:
         a, b = untimed_rows(os.path.join(before, name)), untimed_rows(os.path.join(after, name))
-        diff = next(((i, k) for i, (x, y) in enumerate(zip(a, b)) for k in {*x, *y} if x.get(k) != y.get(k)), None)
+        diff = next(((i, k) for i, (x, y) in enumerate(zip(a, b)) for k in x if k not in y or x[k] != y[k]), None)
+        added = sorted({k for y in b for k in y} - {k for x in a for k in x})
         if len(a) != len(b) or diff:
             same = False
             print(f"{name}: DIFFERENT ({len(a)} vs {len(b)} rows; first difference: row, field {diff})")
         else:
-            print(f"{name}: SAME ({len(a)} rows)")
+            print(f"{name}: SAME ({len(a)} rows{'; new fields: ' + ', '.join(added) if added else ''})")
     return same
 
 

@@ -1237,6 +1237,13 @@ def test_reference_runs_compare_sees_a_changed_number_and_ignores_timing(tmp_pat
     result = tool("reference_runs.py", "--compare", tmp_path / "before", tmp_path / "moved", expect_rc=1)
     assert "control-trac: DIFFERENT (2 vs 2 rows; first difference: row, field (1, 'episode_return'))" in result.stdout
     assert result.stdout.count("SAME") == len(reference_runs.RUNS) - 1
+    # A field that only the new runs log (a new diagnostic) is named, not a difference; a field they lost is one.
+    shutil.copytree(tmp_path / "same", tmp_path / "grown")
+    grown = tmp_path / "grown" / "procgen-adam" / "metrics.jsonl"
+    grown.write_text("".join(json.dumps({**r, "grad_norm": 0.5}) + "\n" for r in rows))
+    result = tool("reference_runs.py", "--compare", tmp_path / "before", tmp_path / "grown")
+    assert "procgen-adam: SAME (2 rows; new fields: grad_norm)" in result.stdout
+    assert not reference_runs.compare(str(tmp_path / "grown"), str(tmp_path / "before"))
 
 
 def test_reset_split_splits_each_seed_at_the_others_first_update_at_zero_by_hand(tmp_path):
