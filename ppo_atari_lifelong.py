@@ -354,10 +354,13 @@ class Agent(nn.Module):
         self.actor = init_layer(nn.Linear(256, num_actions), gain=0.01)
         self.critic = init_layer(nn.Linear(256, 1), gain=1.0)
 
-    def features(self, obs):
+    def network_input(self, obs):  # uint8 observations as the CNN takes them
         if obs.dim() == 5:  # (N, stack, H, W, colour) -> (N, stack * colour, H, W)
             obs = obs.permute(0, 1, 4, 2, 3).flatten(1, 2)
-        return self.network(obs.float() / self.pixel_divisor)
+        return obs.float() / self.pixel_divisor
+
+    def features(self, obs):
+        return self.network(self.network_input(obs))
 
     def get_value(self, obs):
         return self.critic(self.features(obs)).squeeze(1)
@@ -372,6 +375,40 @@ class Agent(nn.Module):
         log_prob = log_probs.gather(1, action.unsqueeze(1)).squeeze(1)
         entropy = -(log_probs.exp() * log_probs).sum(1)
         return action, log_prob, entropy, self.critic(hidden).squeeze(1)
+
+
+# Plasticity diagnostics, once per update after it, on a fixed subsample of its batch: a plain pass through the layers
+# under no_grad (no hooks, no random number drawn), so no other number of the run moves.
+DORMANT_TAU = 0.025  # ReDo's threshold (Sokar et al. 2023), Plasticine's (2025) for ReLU networks
+RANK_DELTA = 0.01  # srank's delta (Kumar et al. 2021)
+DIAGNOSTIC_ROWS = 256  # the subsample: every k-th rollout step of every env, the least k that keeps at most this many
+HIDDEN_ACTIVATIONS = (nn.ReLU,)  # the trunk's: the last conv's 32 channels, the 256 units (not the
+# residual blocks' inner ReLUs, which are calls, not layers)
+
+
+def plasticity_diagnostics(networks: dict, inputs: torch.Tensor, params: list, initial_params: list) -> dict:
+    """Each nn.Sequential of `networks` (key: its fields' suffix) on `inputs`, over the units of its HIDDEN_ACTIVATIONS
+    layers (an output; a conv channel, averaged over its positions): dormant_fraction, the share of units whose mean
+    |activation|, divided by the mean of that over their layer, is <= DORMANT_TAU; feature_rank, the srank of the last
+    such layer's outputs, the fewest singular values that sum to 1 - RANK_DELTA of them all (0 if all are 0). Then the
+    weights, all tensors as one vector: weight_norm, the L2 norm of `params`; distance_from_init, that of params - init."""
+    values = {}
+    with torch.no_grad():
+        for suffix, network in networks.items():
+            x, dormant, units = inputs, 0, 0
+            for layer in network:
+                x = layer(x)
+                if isinstance(layer, HIDDEN_ACTIVATIONS):
+                    score = x.abs().mean([dim for dim in range(x.dim()) if dim != 1])  # one per unit
+                    dormant, units, features = dormant + (score <= DORMANT_TAU * score.mean()).sum(), units + len(score), x
+            singular = torch.linalg.svdvals(features.flatten(1))  # in descending order
+            rank = (singular.cumsum(0) < (1 - RANK_DELTA) * singular.sum()).sum() + (singular.sum() > 0)
+            values |= {f"dormant_fraction{suffix}": dormant.double() / units, f"feature_rank{suffix}": rank}
+        values["weight_norm"] = torch.linalg.vector_norm(torch.stack([p.norm() for p in params]))
+        distances = [(p - p0).norm() for p, p0 in zip(params, initial_params, strict=True)]
+        values["distance_from_init"] = torch.linalg.vector_norm(torch.stack(distances))
+    values = dict(zip(values, torch.stack([value.double() for value in values.values()]).tolist()))  # one host sync
+    return {name: int(value) if name.startswith("feature_rank") else value for name, value in values.items()}
 
 
 def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
@@ -412,9 +449,12 @@ def main():
     }
     with Run(args, checkpoint, run_name, description, total_updates) as run:
         agent = Agent(obs_shape, num_actions, args.raw_pixels).to(device)
+        initial_weights = [p.detach().clone() for p in agent.parameters()]  # distance_from_init's
         trac_active = checkpoint["trac_active"] if checkpoint else args.optimizer == "trac" and warmstart_updates == 0
         if checkpoint is not None:
             agent.load_state_dict(checkpoint["agent"])
+            # a checkpoint saved before the diagnostics has none: the fresh agent's are the same (built after the seed)
+            initial_weights = [w.to(device) for w in checkpoint.get("initial_weights", initial_weights)]
         optimizer = make_optimizer(agent, args, trac_active)
         if checkpoint is not None:
             optimizer.load_state_dict(checkpoint["optimizer"])
@@ -435,6 +475,7 @@ def main():
                 "agent": agent.state_dict(),
                 "optimizer": optimizer.state_dict(),
                 "trac_active": trac_active,
+                "initial_weights": initial_weights,
                 "env_seeds": env_seed_rng.bit_generator.state,
                 "reward_normalizer": normalizer.state() if normalizer is not None else None,
             }
@@ -532,8 +573,10 @@ def main():
 
                     optimizer.zero_grad()
                     loss.backward()
-                    if args.max_grad_norm > 0:
-                        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    if args.max_grad_norm > 0:  # it returns the norm before clipping
+                        grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    else:
+                        grad_norm = nn.utils.get_total_norm([p.grad for p in agent.parameters() if p.grad is not None])
                     optimizer.step()
                     logged = {
                         "policy_loss": pg_loss,
@@ -541,6 +584,7 @@ def main():
                         "entropy": entropy_loss,
                         "approx_kl": approx_kl,
                         "clipfrac": clipfrac,
+                        "grad_norm": grad_norm,  # before clipping
                     }  # add an entry here to log another
                     logged_sums = logged_sums + torch.stack(list(logged.values())).detach()  # no host sync
             num_minibatches = args.update_epochs * args.num_minibatches
@@ -550,9 +594,14 @@ def main():
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
             # log: one metrics.jsonl row (add a field here to log it)
+            diagnostics_start = time.perf_counter()  # the weights after the update, on its rollout's every k-th step
+            sample = agent.network_input(obs_buf[:: -(-batch_size // DIAGNOSTIC_ROWS)].flatten(0, 1)[:DIAGNOSTIC_ROWS])
+            diagnostics = plasticity_diagnostics({"": agent.network}, sample, list(agent.parameters()), initial_weights)
+            diagnostics_time = time.perf_counter() - diagnostics_start
             fields = {
                 "game": game,
                 **logged_means,
+                **diagnostics,
                 "learning_rate": optimizer.param_groups[0]["lr"],
                 "raw_reward_mean": raw_reward_sum / batch_size,
                 "learned_reward_mean": float(rewards_buf.mean()),
@@ -561,6 +610,7 @@ def main():
                 "env_time_s": env_time,
                 "inference_time_s": rollout_time - env_time,
                 "update_time_s": update_time,
+                "diagnostics_time_s": diagnostics_time,
                 "peak_gpu_memory_mib": torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else None,
             }
             scale = float(optimizer.scale) if trac_active else None

@@ -291,6 +291,39 @@ class Agent(nn.Module):
         return [p for p in self.parameters() if p.requires_grad]
 
 
+# Plasticity diagnostics, once per update after it, on a fixed subsample of its batch: a plain pass through the layers
+# under no_grad (no hooks, no random number drawn), so no other number of the run moves.
+DORMANT_TAU = 0.025  # ReDo's threshold (Sokar et al. 2023), Plasticine's (2025) for ReLU networks
+RANK_DELTA = 0.01  # srank's delta (Kumar et al. 2021)
+DIAGNOSTIC_ROWS = 256  # the subsample: every k-th rollout step of every env, the least k that keeps at most this many
+HIDDEN_ACTIVATIONS = (nn.LeakyReLU, nn.ReLU, CReLU)  # each MLP's 3 hidden layers of 128 units
+
+
+def plasticity_diagnostics(networks: dict, inputs: torch.Tensor, params: list, initial_params: list) -> dict:
+    """Each nn.Sequential of `networks` (key: its fields' suffix) on `inputs`, over the units of its HIDDEN_ACTIVATIONS
+    layers (an output; a conv channel, averaged over its positions): dormant_fraction, the share of units whose mean
+    |activation|, divided by the mean of that over their layer, is <= DORMANT_TAU; feature_rank, the srank of the last
+    such layer's outputs, the fewest singular values that sum to 1 - RANK_DELTA of them all (0 if all are 0). Then the
+    weights, all tensors as one vector: weight_norm, the L2 norm of `params`; distance_from_init, that of params - init."""
+    values = {}
+    with torch.no_grad():
+        for suffix, network in networks.items():
+            x, dormant, units = inputs, 0, 0
+            for layer in network:
+                x = layer(x)
+                if isinstance(layer, HIDDEN_ACTIVATIONS):
+                    score = x.abs().mean([dim for dim in range(x.dim()) if dim != 1])  # one per unit
+                    dormant, units, features = dormant + (score <= DORMANT_TAU * score.mean()).sum(), units + len(score), x
+            singular = torch.linalg.svdvals(features.flatten(1))  # in descending order
+            rank = (singular.cumsum(0) < (1 - RANK_DELTA) * singular.sum()).sum() + (singular.sum() > 0)
+            values |= {f"dormant_fraction{suffix}": dormant.double() / units, f"feature_rank{suffix}": rank}
+        values["weight_norm"] = torch.linalg.vector_norm(torch.stack([p.norm() for p in params]))
+        distances = [(p - p0).norm() for p, p0 in zip(params, initial_params, strict=True)]
+        values["distance_from_init"] = torch.linalg.vector_norm(torch.stack(distances))
+    values = dict(zip(values, torch.stack([value.double() for value in values.values()]).tolist()))  # one host sync
+    return {name: int(value) if name.startswith("feature_rank") else value for name, value in values.items()}
+
+
 def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
     """The optimizer of the agent's trainable parameters: Adam (AdamW with weight decay), Mechanic or the authors' TRAC
     around it, or with use_trac our TRAC around it; at the end of a warm start, our TRAC around `warmed_up`, the Adam that
@@ -429,6 +462,8 @@ def main():
             agent.load_state_dict(checkpoint["agent"])
             trac_active = checkpoint["trac_active"]
         optimizer = make_optimizer(agent, args, trac_active)
+        # the weights the trained networks were initialized with: L2-init's reference and distance_from_init's (new ones
+        # at each --reset-on-shift and --plasticity-injection: the fresh networks' initial weights)
         l2_init_reference = [p.detach().clone() for p in agent.trainable_parameters()]
         if checkpoint is not None:
             load_optimizer_state(optimizer, checkpoint["optimizer"])
@@ -525,6 +560,7 @@ def main():
                 b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std(correction=0) + 1e-5)
 
             # optimize the policy and value networks; `logged` names what metrics.jsonl and W&B get (update means)
+            update_start = time.perf_counter()
             trainable, clips_before = agent.trainable_parameters(), scale_and_clips(optimizer)[1]
             logged_sums, num_minibatches = 0, 0
             for epoch in range(args.update_epochs):
@@ -560,8 +596,10 @@ def main():
 
                     optimizer.zero_grad()
                     loss.backward()
-                    if args.max_grad_norm > 0:
-                        nn.utils.clip_grad_norm_(trainable, args.max_grad_norm)
+                    if args.max_grad_norm > 0:  # it returns the norm before clipping
+                        grad_norm = nn.utils.clip_grad_norm_(trainable, args.max_grad_norm)
+                    else:
+                        grad_norm = nn.utils.get_total_norm([p.grad for p in trainable if p.grad is not None])
                     optimizer.step()
                     logged = {
                         "policy_loss": pg_loss,
@@ -569,19 +607,31 @@ def main():
                         "entropy": entropy_loss,
                         "approx_kl": approx_kl,
                         "clipfrac": clipfrac,
+                        "grad_norm": grad_norm,  # before clipping
                     }  # add an entry here to log another
                     logged_sums = logged_sums + torch.stack(list(logged.values())).detach()  # no host sync
                     num_minibatches += 1
             logged_means = dict(zip(logged, (logged_sums / num_minibatches).tolist()))  # one host sync
+            update_time = time.perf_counter() - update_start
             if not all(param.isfinite().all() for param in agent.parameters()):  # before a checkpoint keeps them
                 raise FloatingPointError("the weights are not finite (the updates diverged)")
 
             # log: one metrics.jsonl row (add a field here to log it)
+            diagnostics_start = time.perf_counter()  # after the update: the networks that train (with
+            # --plasticity-injection the fresh ones), on the rollout's every k-th step of the envs still playing
+            k, trained = -(-batch_size // DIAGNOSTIC_ROWS), {"_policy": agent.policy, "_value": agent.value}
+            networks = {suffix: getattr(network, "fresh", network) for suffix, network in trained.items()}
+            sample = obs[::k][valid[::k]][:DIAGNOSTIC_ROWS]
+            diagnostics = plasticity_diagnostics(networks, sample, trainable, l2_init_reference)
+            diagnostics_time = time.perf_counter() - diagnostics_start
             fields = {
                 "batch_size": batch_size,
                 **logged_means,
+                **diagnostics,
                 "learning_rate": optimizer.param_groups[0]["lr"],
                 "nonfinite_steps": optimizer.nonfinite_steps if isinstance(optimizer, TRAC) else None,
+                "update_time_s": update_time,
+                "diagnostics_time_s": diagnostics_time,
             }
             scale, clips = scale_and_clips(optimizer)  # TRAC's S, Mechanic's sum of s; None for plain Adam
             fields["scale_clips"] = None if clips is None else clips - (clips_before or 0)

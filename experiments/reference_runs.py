@@ -19,7 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from sweep import fail
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TIMING_FIELDS = ("sps", "env_time_s", "inference_time_s", "update_time_s")
+TIMING_FIELDS = ("sps", "env_time_s", "inference_time_s", "update_time_s", "diagnostics_time_s")
 CONTROL = "ppo_control_lifelong.py --env-id CartPole-v1 --num-tasks 2 --updates-per-task 5 --max-episode-steps 50".split()
 PROCGEN = (
     "ppo_procgen_lifelong.py --env-id chaser --num-envs 2 --num-steps 16 --num-minibatches 2 --steps-per-task 96 --num-tasks 2"
