@@ -99,6 +99,15 @@ def test_feature_rank_is_srank_with_delta_001(singular, rank):
         assert got["dormant_fraction"] == 1.0
 
 
+def test_activations_that_overflow_give_nan_not_an_error():
+    # Weights on their way to diverging (finite, but 1e30 times 1e30 overflows float32): the SVD would raise on inf, so
+    # dormant_fraction and feature_rank are NaN (null in a row); the weights' norms are still computed.
+    network = nn.Sequential(linear([[1e30], [1.0]]), nn.ReLU(), linear([[1e30, 0], [0, 1]]), nn.ReLU())
+    got = diagnostics({"": network}, torch.tensor([[1.0], [2.0]]), [torch.tensor([3.0, 4.0])], [torch.zeros(2)])
+    assert math.isnan(got["dormant_fraction"]) and math.isnan(got["feature_rank"])
+    assert (got["weight_norm"], got["distance_from_init"]) == (5.0, 5.0)
+
+
 def test_a_conv_channel_is_one_unit_averaged_over_its_positions():
     # Two channels of a 1x1 conv: the first passes the input, the second is dead; then 3 units after a Linear, one
     # dead. The Flatten between them is not a unit layer.
