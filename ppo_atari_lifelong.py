@@ -377,43 +377,6 @@ class Agent(nn.Module):
         return action, log_prob, entropy, self.critic(hidden).squeeze(1)
 
 
-# Plasticity diagnostics, once per update after it, on a fixed subsample of its batch: a plain pass through the layers
-# under no_grad (no hooks, no random number drawn), so no other number of the run moves.
-DORMANT_TAU = 0.025  # ReDo's threshold (Sokar et al. 2023), Plasticine's (2025) for ReLU networks
-RANK_DELTA = 0.01  # srank's delta (Kumar et al. 2021)
-DIAGNOSTIC_ROWS = 256  # the subsample: every k-th rollout step of every env, the least k that keeps at most this many
-HIDDEN_ACTIVATIONS = (nn.ReLU,)  # the trunk's: the last conv's 32 channels, the 256 units (not the
-# residual blocks' inner ReLUs, which are calls, not layers)
-
-
-def plasticity_diagnostics(networks: dict, inputs: torch.Tensor, params: list, initial_params: list) -> dict:
-    """Each nn.Sequential of `networks` (key: its fields' suffix) on `inputs`, over the units of its HIDDEN_ACTIVATIONS
-    layers (an output; a conv channel, averaged over its positions): dormant_fraction, the share of units whose mean
-    |activation|, divided by the mean of that over their layer, is <= DORMANT_TAU; feature_rank, the srank of the last
-    such layer's outputs, the fewest singular values that sum to 1 - RANK_DELTA of them all (0 if all are 0); both NaN
-    (null in a row) if an activation is not finite (weights on their way to diverging). Then the weights, all tensors as
-    one vector: weight_norm, the L2 norm of `params`; distance_from_init, that of params - init."""
-    values = {}
-    with torch.no_grad():
-        for suffix, network in networks.items():
-            x, dormant, units, finite = inputs, 0, 0, True
-            for layer in network:
-                x = layer(x)
-                if isinstance(layer, HIDDEN_ACTIVATIONS):
-                    score = x.abs().mean([dim for dim in range(x.dim()) if dim != 1])  # one per unit
-                    dormant, units, features = dormant + (score <= DORMANT_TAU * score.mean()).sum(), units + len(score), x
-                    finite = finite & score.isfinite().all()  # a finite mean |x|: every x finite
-            singular = torch.linalg.svdvals(torch.where(finite, features, 0).flatten(1))  # descending; it fails on inf
-            rank = (singular.cumsum(0) < (1 - RANK_DELTA) * singular.sum()).sum() + (singular.sum() > 0)
-            values[f"dormant_fraction{suffix}"] = torch.where(finite, dormant.double() / units, math.nan)
-            values[f"feature_rank{suffix}"] = torch.where(finite, rank, math.nan)
-        values["weight_norm"] = torch.linalg.vector_norm(torch.stack([p.norm() for p in params]))
-        distances = [(p - p0).norm() for p, p0 in zip(params, initial_params, strict=True)]
-        values["distance_from_init"] = torch.linalg.vector_norm(torch.stack(distances))
-    values = dict(zip(values, torch.stack([value.double() for value in values.values()]).tolist()))  # one host sync
-    return {name: int(v) if name.startswith("feature_rank") and math.isfinite(v) else v for name, v in values.items()}
-
-
 def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
     """Adam, or TRAC from the weights as they are around a fresh Adam (the official code); at the end of a warm start
     with --no-warmstart-fresh-adam, TRAC around `warmed_up`, the Adam that warmed up."""
@@ -623,6 +586,43 @@ def main():
         if envs is not None:
             envs.close()
     sys.exit(run.exit_code)
+
+
+# Plasticity diagnostics, which main() logs once per update, after it, on a fixed subsample of its batch: a plain
+# pass through the layers under no_grad (no hooks, no random number drawn), so no other number of the run moves.
+DORMANT_TAU = 0.025  # ReDo's threshold (Sokar et al. 2023), Plasticine's (2025) for ReLU networks
+RANK_DELTA = 0.01  # srank's delta (Kumar et al. 2021)
+DIAGNOSTIC_ROWS = 256  # the subsample: every k-th rollout step of every env, the least k that keeps at most this many
+HIDDEN_ACTIVATIONS = (nn.ReLU,)  # the trunk's: the last conv's 32 channels, the 256 units (not the
+# residual blocks' inner ReLUs, which are calls, not layers)
+
+
+def plasticity_diagnostics(networks: dict, inputs: torch.Tensor, params: list, initial_params: list) -> dict:
+    """Each nn.Sequential of `networks` (key: its fields' suffix) on `inputs`, over the units of its HIDDEN_ACTIVATIONS
+    layers (an output; a conv channel, averaged over its positions): dormant_fraction, the share of units whose mean
+    |activation|, divided by the mean of that over their layer, is <= DORMANT_TAU; feature_rank, the srank of the last
+    such layer's outputs, the fewest singular values that sum to 1 - RANK_DELTA of them all (0 if all are 0); both NaN
+    (null in a row) if an activation is not finite (weights on their way to diverging). Then the weights, all tensors as
+    one vector: weight_norm, the L2 norm of `params`; distance_from_init, that of params - init."""
+    values = {}
+    with torch.no_grad():
+        for suffix, network in networks.items():
+            x, dormant, units, finite = inputs, 0, 0, True
+            for layer in network:
+                x = layer(x)
+                if isinstance(layer, HIDDEN_ACTIVATIONS):
+                    score = x.abs().mean([dim for dim in range(x.dim()) if dim != 1])  # one per unit
+                    dormant, units, features = dormant + (score <= DORMANT_TAU * score.mean()).sum(), units + len(score), x
+                    finite = finite & score.isfinite().all()  # a finite mean |x|: every x finite
+            singular = torch.linalg.svdvals(torch.where(finite, features, 0).flatten(1))  # descending; it fails on inf
+            rank = (singular.cumsum(0) < (1 - RANK_DELTA) * singular.sum()).sum() + (singular.sum() > 0)
+            values[f"dormant_fraction{suffix}"] = torch.where(finite, dormant.double() / units, math.nan)
+            values[f"feature_rank{suffix}"] = torch.where(finite, rank, math.nan)
+        values["weight_norm"] = torch.linalg.vector_norm(torch.stack([p.norm() for p in params]))
+        distances = [(p - p0).norm() for p, p0 in zip(params, initial_params, strict=True)]
+        values["distance_from_init"] = torch.linalg.vector_norm(torch.stack(distances))
+    values = dict(zip(values, torch.stack([value.double() for value in values.values()]).tolist()))  # one host sync
+    return {name: int(v) if name.startswith("feature_rank") and math.isfinite(v) else v for name, v in values.items()}
 
 
 # ==================================================================================================
