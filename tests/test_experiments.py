@@ -1683,21 +1683,21 @@ def test_a_minatar_sweep_runs_on_its_games_axis_and_aggregates_as_a_suite_of_its
 
 
 def test_metric_reads_any_numeric_field_of_the_rows_and_names_those_there_are_when_absent(tmp_path, monkeypatch):
-    # The diagnostics of issue 58 (dormant_fraction_actor, grad_norm, ...) are read as scale is: per update, nulls left out.
+    # The diagnostics of issue 58 (dormant_fraction_policy, grad_norm, ...) are read as scale is: per update, nulls left out.
     runs = tmp_path / "runs"
     for seed in (1, 2):
         dormant = [0.1 * seed] * 3 + [0.3 * seed] * 3  # a run's mean: 0.2 at seed 1, 0.4 at seed 2
-        fields = {"dormant_fraction_actor": dormant, "grad_norm": [1.0, None, 3.0, 3.0, 3.0, 3.0], "game": ["Breakout"] * 6}
+        fields = {"dormant_fraction_policy": dormant, "grad_norm": [1.0, None, 3.0, 3.0, 3.0, 3.0], "game": ["Breakout"] * 6}
         write_run(runs, "CartPole-v1", ADAM, seed, [10] * 6, fields=fields)
         write_run(runs, "CartPole-v1", TRAC, seed, [20] * 6, fields={"grad_norm": [2.0] * 6})
-    result = tool("aggregate.py", runs, "--metric", "dormant_fraction_actor", "--metric", "grad_norm")
-    header, rows = markdown_rows(result.stdout, "### dormant_fraction_actor: mean over a run's updates")
+    result = tool("aggregate.py", runs, "--metric", "dormant_fraction_policy", "--metric", "grad_norm")
+    header, rows = markdown_rows(result.stdout, "### dormant_fraction_policy: mean over a run's updates")
     # adam: the seeds' means 0.2 and 0.4, standard error 0.1; trac's runs do not log it.
     assert header == ["adam", "trac"] and rows["CartPole-v1"] == ["0.3 ± 0.1 (2)", "–"]
     _, rows = markdown_rows(result.stdout, "### grad_norm: mean over a run's updates")
     assert rows["CartPole-v1"] == ["2.6 ± 0 (2)", "2 ± 0 (2)"]  # (1 + 3 * 4) / 5: the null is left out
     # A field that no row holds as a number (absent, or text like MinAtar's game) is refused, naming those there are.
-    there = "dormant_fraction_actor, episode_return, episodes, global_step, grad_norm, sps, task, update"
+    there = "dormant_fraction_policy, episode_return, episodes, global_step, grad_norm, sps, task, update"
     for metric in ("feature_rank", "game"):
         for name, more in (("aggregate.py", []), ("plot.py", ["--out", tmp_path / "plots"])):
             refused = tool(name, runs, "--metric", metric, *more, expect_rc=2)
@@ -1708,8 +1708,8 @@ def test_metric_reads_any_numeric_field_of_the_rows_and_names_those_there_are_wh
     assert not (tmp_path / "plots").exists()
 
     # plot.py: one figure per --metric, each method's mean ± SE over seeds per update.
-    result = tool("plot.py", runs, "--out", tmp_path / "plots", "--metric", "dormant_fraction_actor", "--metric", "grad_norm")
-    for metric in ("dormant_fraction_actor", "grad_norm"):
+    result = tool("plot.py", runs, "--out", tmp_path / "plots", "--metric", "dormant_fraction_policy", "--metric", "grad_norm")
+    for metric in ("dormant_fraction_policy", "grad_norm"):
         path = tmp_path / "plots" / f"metric-{metric}.png"
         assert path.read_bytes()[:4] == b"\x89PNG" and f"wrote {path}" in result.stdout
     figures = []
