@@ -238,7 +238,8 @@ def validate_args(args: Args) -> None:
     for name in ("trac_betas", "trac_eps"):
         if getattr(args, name) != getattr(Args, name) and args.optimizer != "trac":
             raise ValueError(f"--{name.replace('_', '-')} needs --optimizer trac, got {args.optimizer}")
-    num_tasks = args.num_tasks or len(resolve_games(args.games)[0])
+    games, _ = resolve_games(args.games)  # ValueError: an unknown game, or games of different action counts
+    num_tasks = args.num_tasks or len(games)
     if args.warmstart_steps >= num_tasks * (args.steps_per_task // batch_size) * batch_size:
         raise ValueError(f"--warmstart-steps {args.warmstart_steps} leaves no update for TRAC")
 

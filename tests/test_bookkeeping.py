@@ -282,7 +282,7 @@ def test_every_refusal_is_one_line_with_exit_code_2_before_any_env_starts(script
         lines = stderr.strip().splitlines()
         assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), (name, rc, stderr[-2000:])
         assert cases[name][1] in lines[0], (name, lines[0])
-    assert time.time() - began < 150  # imports only, on a busy 2-core machine
+    assert time.time() - began < 300  # a hang guard: 36 processes that only import, on a busy 2-core machine
     assert not fresh.exists() and not marker.exists()
     assert (dirs["short"] / "metrics.jsonl").read_bytes() == metrics_before  # nothing rewritten
     assert read_summary(own)["completed"] is True
