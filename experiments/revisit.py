@@ -16,19 +16,16 @@ import sys
 import numpy as np
 from scipy import stats
 
-from aggregate import load_runs
+from aggregate import load_runs, task_mean_returns
 
 
 def task_games_and_means(rows: list) -> list:
     """[(game, mean return or None)] per task, in task order, from a run's metrics rows."""
-    games, sums, counts = {}, {}, {}
+    games = {}
     for row in rows:
-        task = row["task"]
-        games.setdefault(task, row.get("game"))
-        if row["episodes"]:
-            sums[task] = sums.get(task, 0.0) + row["episode_return"]
-            counts[task] = counts.get(task, 0) + 1
-    return [(games[task], sums[task] / counts[task] if task in counts else None) for task in sorted(games)]
+        games.setdefault(row["task"], row.get("game"))
+    means = task_mean_returns(rows, max(games, default=-1) + 1)
+    return [(games.get(task), mean) for task, mean in enumerate(means)]
 
 
 def visits(runs: list) -> dict:
