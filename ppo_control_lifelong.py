@@ -1,4 +1,4 @@
-"""Lifelong PPO on Gym Control (CartPole-v1, Acrobot-v1, LunarLander-v3), with Adam, TRAC or Mechanic.
+"""Lifelong PPO on Gym Control (CartPole-v1, Acrobot-v1, LunarLander-v3, MountainCar-v0), with Adam, TRAC or Mechanic.
 
 The paper's control protocol and its reference code's PPO: a task shifts every observation by a constant
 offset; an update plays whole episodes side by side and learns from their discounted reward-to-go.
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from trac import TRAC
+from trac import MAX_ERFI_ARG, TRAC
 
 
 @dataclasses.dataclass
@@ -44,7 +44,7 @@ class Args:
 
     # Lifelong schedule
     env_id: str = "CartPole-v1"
-    """the environment: CartPole-v1, Acrobot-v1 or LunarLander-v3"""
+    """the environment: CartPole-v1, Acrobot-v1, LunarLander-v3 or MountainCar-v0 (C-CHAIN's TRAC failure)"""
     num_tasks: int = 10
     """the number of tasks (pieces of the lifelong schedule)"""
     updates_per_task: int = 200
@@ -71,6 +71,12 @@ class Args:
     """with trac or trac-official: the tuners' discount factors, comma-separated, each in [0, 1)"""
     trac_eps: float = 1e-8
     """with trac or trac-official: the tuners' eps (their output's scale and their denominator's guard)"""
+    trac_recover_base: bool = False
+    """with trac: each step, recover the base iterate as (theta - theta_ref) / (S + eps), as the authors' TRAC does"""
+    trac_sigma_init: float = 0.0
+    """with trac: the tuners' sigma at the start (0, the paper's; the authors' TRAC starts it at 1e-8)"""
+    trac_float32_erfi: bool = False
+    """with trac: the tuners' erfi through the authors' float32 approximation, not scipy's float64 one"""
 
     # PPO
     num_envs: int = 2
@@ -127,7 +133,7 @@ class Args:
     """continue the run in this run dir with its own flags (only --cuda, --track, W&B names, --checkpoint-every may change)"""
 
 
-ENV_IDS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
+ENV_IDS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3", "MountainCar-v0")
 HIDDEN_WIDTH = 128
 NUM_HIDDEN_LAYERS = 3
 CARTPOLE_GRAVITY = 9.8
@@ -175,6 +181,13 @@ def validate_args(args: Args) -> None:
     if not parse_betas(args.trac_betas) or not all(0 <= beta < 1 for beta in parse_betas(args.trac_betas)):
         raise ValueError(f"--trac-betas must be comma-separated numbers in [0, 1), got {args.trac_betas!r}")
     uses_trac = args.optimizer in ("trac", "trac-official")
+    if not math.isfinite(args.trac_sigma_init):
+        raise ValueError(f"--trac-sigma-init must be finite, got {args.trac_sigma_init}")
+    for name in ("trac_recover_base", "trac_sigma_init", "trac_float32_erfi"):  # the authors' departures, in ours
+        if getattr(args, name) != getattr(Args, name) and args.optimizer != "trac":
+            raise ValueError(f"--{name.replace('_', '-')} needs --optimizer trac, got {args.optimizer}")
+    if args.trac_recover_base and not args.trac_sigma_init > 0:  # S_1 = 0, so theta_1 - theta_ref = 0 is all it recovers
+        raise ValueError("--trac-recover-base needs --trac-sigma-init above 0: from 0, S and the base iterate stay at 0")
     for name in ("trac_betas", "trac_eps"):
         if getattr(args, name) != getattr(Args, name) and not uses_trac:
             raise ValueError(f"--{name.replace('_', '-')} needs --optimizer trac or trac-official, got {args.optimizer}")
@@ -201,7 +214,7 @@ def validate_args(args: Args) -> None:
 
 def memory_needs(args: Args) -> dict:
     """{the flags behind a size: about the bytes it needs}, for a refusal before a run that cannot fit."""
-    # A LunarLander env holds ~100 KiB (CartPole, Acrobot 3-4), a rollout row of one env ~100 bytes, kept a few times
+    # A LunarLander env holds ~100 KiB (CartPole, Acrobot, MountainCar 3-4), a rollout row of one env ~100 bytes, kept a few times
     # over by the update, a task's offsets and counters 1 KiB.
     horizon, horizon_flag = (
         (args.num_steps, "--num-steps") if args.num_steps else (args.max_episode_steps, "--max-episode-steps")
@@ -296,7 +309,7 @@ def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
     around it, or with use_trac our TRAC around it; at the end of a warm start, our TRAC around `warmed_up`, the Adam that
     warmed up."""
     if warmed_up is not None:
-        return TRAC(warmed_up, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
+        return our_trac(warmed_up, args)
     # fused: torch's CPU default made Adam's step dearer than the passes (CartPole: 1.9 ms, foreach 1.4, fused 0.5)
     adam_class = torch.optim.AdamW if args.weight_decay > 0 else torch.optim.Adam
     if args.optimizer == "mechanic":  # with its authors' defaults
@@ -308,7 +321,54 @@ def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
     base = adam_class(
         agent.trainable_parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=args.weight_decay, fused=True
     )
-    return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps) if use_trac else base
+    return our_trac(base, args) if use_trac else base
+
+
+def our_trac(base, args: Args) -> TRAC:
+    """trac.py's TRAC around `base`, or, with any of --trac-recover-base, --trac-sigma-init, --trac-float32-erfi, the
+    variant below with those of the authors' departures switched on."""
+    if args.trac_recover_base or args.trac_sigma_init != 0 or args.trac_float32_erfi:
+        return TRACWithPackageDepartures(base, args)
+    return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
+
+
+class TRACWithPackageDepartures(TRAC):
+    """Our TRAC with any of the three ways the authors' TRAC (trac-optimizer 0.0.2) departs from it switched on, to test
+    which of them moves a run's outcome (trac.py's docstring lists them): the base iterate recovered from the weights,
+    sigma starting above 0, and erfi in float32. It reads TRAC's internals: a study, not an API."""
+
+    def __init__(self, base, args: Args):
+        self.recover_base, self.sigma_init = args.trac_recover_base, args.trac_sigma_init
+        self.float32_erfi = args.trac_float32_erfi
+        super().__init__(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
+
+    def reset_reference(self):
+        super().reset_reference()
+        self._sigma = [self.sigma_init] * len(self.betas)  # Alg. 2's sigma_j, from sigma_init instead of 0
+
+    def step(self, closure=None):
+        # the package's base iterate, from the weights: theta_base_t - theta_ref = (theta_t - theta_ref) / (S_t + eps), in
+        # the weights' dtype; it shrinks the base iterate while S ~ eps, and a clip (theta_t = theta_ref) discards it
+        if self.recover_base:
+            denominator = self._scale + self.eps
+            for block in self._blocks:
+                torch.sub(block.theta, block.ref, out=block.delta)
+                block.delta.div_(denominator) if denominator != 0 else block.delta.zero_()
+                if block.base is not None:  # a base that steps a stored theta_base (weight decay) steps the recovered one
+                    torch.add(block.ref, block.delta, out=block.base)
+        return super().step(closure)
+
+    def _update_tuners(self, h):
+        super()._update_tuners(h)  # v and sigma in float64, as ours
+        if self.float32_erfi:  # step 3's outputs again, each erfi through the package's float32 approximation
+            from trac_optimizer.trac import erfi as float32_erfi
+
+            arguments = [
+                min(max(sigma_j / (math.sqrt(2.0 * v_j) + self.eps), -MAX_ERFI_ARG), MAX_ERFI_ARG)
+                for sigma_j, v_j in zip(self._sigma, self._v)
+            ]  # clipped as ours: the package's erfi overflows near 9.57
+            gain = self.eps / float(float32_erfi(torch.tensor(1.0 / math.sqrt(2.0))))
+            self._scale = gain * float(float32_erfi(torch.tensor(arguments, dtype=torch.float32)).double().sum())
 
 
 # The two baseline packages, Mechanic and the authors' TRAC: the class make_optimizer builds for the latter, the S that

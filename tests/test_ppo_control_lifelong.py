@@ -137,6 +137,17 @@ def test_acrobot_adam_crelu_layer_norm_l2_init(adam_run, tmp_path):
     assert mean_squared_drift(checkpoint) < 0.01 * mean_squared_drift(load_checkpoint(adam_run))
 
 
+def test_mountaincar_trac_plays_capped_episodes_of_two_shifted_observations(tmp_path):
+    flags = "--env-id MountainCar-v0 --optimizer trac --num-tasks 2 --updates-per-task 2"
+    run(SCRIPT, "--run-dir", tmp_path, *TINY[SCRIPT], *flags.split())
+    rows, summary = check_summary_matches_metrics(tmp_path, 2, 2)
+    assert summary["env_id"] == "MountainCar-v0" and all(math.isfinite(row["scale"]) for row in rows)
+    assert rows[0]["obs_offset"] == [0.0, 0.0] and len(rows[2]["obs_offset"]) == 2 and rows[2]["obs_offset"] != [0.0, 0.0]
+    # The car cannot reach the flag within 50 steps from rest: every episode is cut, -1 per step.
+    assert all(row["batch_size"] == 100 and row["episode_return"] == -50.0 for row in rows)
+    assert load_checkpoint(tmp_path)["agent"]["policy.6.weight"].shape == (3, 128)  # push left, none, right
+
+
 def test_acrobot_trac_weight_decay_uniform_shift(tmp_path):
     flags = "--env-id Acrobot-v1 --optimizer trac --weight-decay 0.5 --activation relu --shift-distribution uniform"
     run(
@@ -222,7 +233,11 @@ def test_cartpole_trac_warmstart_gravity_shift(tmp_path):
         (dict(optimizer="mechanic", trac_betas="0.9,0.99"), "--trac-betas needs --optimizer trac or trac-official"),
         (dict(trac_eps=0.0), "--trac-eps must be positive"),
         (dict(optimizer="trac-official", warmstart_updates=5), "cannot wrap the Adam that warmed up"),
-        (dict(env_id="MountainCar-v0"), "unknown --env-id"),
+        (dict(env_id="Pendulum-v1"), "unknown --env-id"),
+        (dict(optimizer="trac-official", trac_sigma_init=1e-8), "--trac-sigma-init needs --optimizer trac"),
+        (dict(optimizer="adam", trac_float32_erfi=True), "--trac-float32-erfi needs --optimizer trac"),
+        (dict(trac_recover_base=True), "--trac-recover-base needs --trac-sigma-init above 0"),
+        (dict(trac_sigma_init=math.inf), "--trac-sigma-init must be finite"),
         (dict(optimizer="adam", warmstart_updates=5), "--warmstart-updates needs --optimizer trac"),
         (dict(env_id="Acrobot-v1", shift="gravity"), "--shift gravity needs --env-id CartPole-v1"),
         (dict(reset_on_shift=True, plasticity_injection=True), "pick one"),
@@ -428,6 +443,52 @@ def test_trac_betas_and_eps_reach_trac_in_every_construction(tmp_path):
     assert read_summary(tmp_path / "three")["args"]["trac_betas"] == "0.9,0.99,0.999"
     scales = [[row["scale"] for row in read_metrics(tmp_path / name)] for name in ("default", "three")]
     assert scales[0] != scales[1] and all(abs(s) > 1e-6 for s in scales[1])  # eps 1e-4 sets S's size, not 1e-8
+
+
+def scales_on_a_shifting_regression(make_optimizer, steps=60):
+    """S after each of `steps` Adam-lr-0.01 steps on a small regression whose target grows every 20 steps."""
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))
+    optimizer, generator, scales = make_optimizer(model.parameters()), torch.Generator().manual_seed(1), []
+    for step in range(steps):
+        x = torch.randn(32, 4, generator=generator)
+        loss = ((model(x) - x.sum(1, keepdim=True) * (1 + step // 20)) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        scales.append(script.scale_and_clips(optimizer)[0])
+    return scales
+
+
+def test_the_packages_three_departures_switched_on_in_ours_give_the_packages_scale():
+    defaults = script.Args()
+    package = scales_on_a_shifting_regression(
+        lambda params: script.official_trac(torch.optim.Adam, script.parse_betas(defaults.trac_betas), 1e-8)(params, lr=0.01)
+    )
+
+    def largest_relative_gap(**departures):
+        args = script.Args(optimizer="trac", **departures)
+        script.validate_args(args)
+        ours = scales_on_a_shifting_regression(lambda params: script.our_trac(torch.optim.Adam(params, lr=0.01), args))
+        return max(abs(a - b) / abs(b) for a, b in zip(ours, package))
+
+    all_three = dict(trac_recover_base=True, trac_sigma_init=1e-8, trac_float32_erfi=True)
+    assert largest_relative_gap(**all_three) < 3e-3  # float32 arithmetic apart, the same algorithm
+    assert largest_relative_gap() > 1 and largest_relative_gap(trac_sigma_init=1e-8, trac_float32_erfi=True) > 1
+    assert largest_relative_gap(trac_recover_base=True, trac_sigma_init=1e-8) > 0.03  # the erfi is the rest
+    assert type(script.our_trac(torch.optim.Adam(torch.nn.Linear(2, 1).parameters()), defaults)) is script.TRAC
+
+
+def test_trac_with_the_packages_departures_runs_and_resumes_bit_for_bit(tmp_path):
+    departures = "--trac-recover-base --trac-sigma-init 1e-8 --trac-float32-erfi"
+    flags = [*TINY[SCRIPT], *f"--env-id CartPole-v1 --num-tasks 2 --updates-per-task 3 {departures}".split()]
+    run(SCRIPT, "--run-dir", tmp_path / "whole", *flags)
+    rows, summary = check_summary_matches_metrics(tmp_path / "whole", 2, 3)
+    assert summary["args"]["trac_recover_base"] is True and summary["args"]["trac_sigma_init"] == 1e-8
+    assert all(math.isfinite(row["scale"]) for row in rows)
+    run(SCRIPT, "--run-dir", tmp_path / "ours", *flags[: -len(departures.split())])
+    assert [row["scale"] for row in read_metrics(tmp_path / "ours")] != [row["scale"] for row in rows]
+    assert_killed_run_resumes_bit_for_bit(tmp_path / "killed", flags, rows)
 
 
 def test_learning_rate_0_is_a_frozen_initial_policy(tmp_path):
