@@ -73,3 +73,21 @@ $S --envs LunarLander-v3,CartPole-v1 $OUT --methods frozen --seeds 6-10
 # (c, extended) At 10 seeds ours against the authors' package on LunarLander is unresolved (-85k
 # [-239k, +69k], p 0.24), so seeds 11-20 there, as (c) plans; CartPole and Acrobot are level at 10.
 $S --envs LunarLander-v3 $OUT --methods trac_official --seeds 11-20
+# Issue 58 (2): adam and trac at seeds 1-5 again, now with the plasticity diagnostics in their rows, into a working
+# root; `experiments/reference_runs.py --compare-grids results/control runs/control-diagnostics` must find every old
+# field equal (a reproduction check of the committed runs) before their rows replace the committed ones.
+$S $ALL --out runs/control-diagnostics --methods adam,trac --seeds 1-5
+# Issue 56 (1): which of the authors' three departures moves ours to their outcome on LunarLander, seeds 1-20 as the
+# package has: the sigma start alone, the float32 erfi alone, the recovered base iterate (it needs the sigma start:
+# from sigma 0 it stays at 0), then all three (a check: ours with the three matches the package's S to 1e-3).
+$S --envs LunarLander-v3 $OUT --methods trac_sigma,trac_erfi32,trac_recover --seeds 1-20
+# Issue 56 (3): C-CHAIN's Control failure of TRAC, MountainCar-v0 on the paper's protocol (episodes capped at 400
+# steps, the reference code's cap and this script's default: -400 is the floor), L2-init at the sweep's default
+# lambda 1 (not tuned on MountainCar); then Adam and L2-init at C-CHAIN's lr 1e-3 at seeds 1-10 (Adam's seeds 1-5 at
+# 1e-3 ran above), L2-init at each env's lambda from above.
+$S --envs MountainCar-v0 $OUT --methods adam,trac,trac_official,mechanic,l2init,frozen --seeds 1-5
+$S $ALL $OUT --methods adam_lr --learning-rate 0.001 --seeds 6-10
+$S --envs CartPole-v1 $OUT --methods l2init_cchain --l2-init-coef 0.001 --seeds 1-10
+$S --envs LunarLander-v3 $OUT --methods l2init_cchain --l2-init-coef 50 --seeds 1-10
+$S --envs Acrobot-v1 $OUT --methods l2init_cchain --l2-init-coef 0.01 --seeds 1-10
+$S --envs LunarLander-v3 $OUT --methods trac_departures --seeds 1-20

@@ -47,7 +47,8 @@ from sweep import METHOD_PARAMETERS, METHODS, fail, parse_method_specs, swept_pa
 PALETTE = (
     [plt.get_cmap("tab20")(i) for i in (6, 0, 4, 2, 8, 10, 12, 14, 16, 18)]
     + [(0.0, 0.0, 0.0, 1.0)]
-    + [plt.get_cmap("tab20")(i) for i in (3, 5, 7, 9, 11, 13, 15, 17, 19)]
+    + [plt.get_cmap("tab20")(i) for i in (3, 5, 7, 9, 11, 13, 15, 17, 19, 1)]
+    + [plt.get_cmap("Dark2")(i) for i in (0, 3, 5, 6)]
 )
 # For the other methods of a figure when the palette's free colours run out (an l2init or adamw sweep).
 SPARE_COLOURS = [plt.get_cmap(name)(i) for name in ("tab20b", "tab20c") for i in range(20)]

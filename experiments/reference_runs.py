@@ -4,8 +4,12 @@
     python experiments/reference_runs.py --out /tmp/after         # at the new one
     python experiments/reference_runs.py --compare /tmp/before /tmp/after
 
+    python experiments/reference_runs.py --compare-grids results/control runs/control-diagnostics
+
 --compare prints one line per run (SAME, or the first row and field that differ) and exits 1 if any differs. A field
-that only the new runs have (a new diagnostic) is named after SAME, not counted as a difference.
+that only the new runs have (a new diagnostic) is named after SAME, not counted as a difference. --compare-grids does
+the same for two sweep roots (metrics.jsonl or .gz): every completed run of the second against the first's run of its
+env, method and seed, so that a rerun of committed runs with new code shows whether it reproduces them.
 Timing fields (sps and the per-phase seconds) are left out: they differ between two runs of one seed.
 """
 
@@ -68,27 +72,52 @@ def untimed_rows(run_dir: str) -> list:
         return untimed([json.loads(line) for line in f])
 
 
+def compare_rows(name: str, a: list, b: list) -> bool:
+    """Every field of the rows `a` must be in `b`'s with the same value; fields only `b` has are new ones, named."""
+    diff = next(((i, k) for i, (x, y) in enumerate(zip(a, b)) for k in x if k not in y or x[k] != y[k]), None)
+    added = sorted({k for y in b for k in y} - {k for x in a for k in x})
+    if len(a) != len(b) or diff:
+        print(f"{name}: DIFFERENT ({len(a)} vs {len(b)} rows; first difference: row, field {diff})")
+        return False
+    print(f"{name}: SAME ({len(a)} rows{'; new fields: ' + ', '.join(added) if added else ''})")
+    return True
+
+
 def compare(before: str, after: str) -> bool:
-    """Every field of BEFORE's rows must be in AFTER's with the same value; fields only AFTER has are new ones, named."""
-    same = True
-    for name in RUNS:
-        a, b = untimed_rows(os.path.join(before, name)), untimed_rows(os.path.join(after, name))
-        diff = next(((i, k) for i, (x, y) in enumerate(zip(a, b)) for k in x if k not in y or x[k] != y[k]), None)
-        added = sorted({k for y in b for k in y} - {k for x in a for k in x})
-        if len(a) != len(b) or diff:
-            same = False
-            print(f"{name}: DIFFERENT ({len(a)} vs {len(b)} rows; first difference: row, field {diff})")
-        else:
-            print(f"{name}: SAME ({len(a)} rows{'; new fields: ' + ', '.join(added) if added else ''})")
-    return same
+    results = [
+        compare_rows(name, untimed_rows(os.path.join(before, name)), untimed_rows(os.path.join(after, name))) for name in RUNS
+    ]
+    return all(results)
+
+
+def compare_grids(old_root: str, new_root: str) -> bool:
+    """Each completed run under new_root against old_root's run of the same env, method and seed."""
+    from aggregate import load_runs
+
+    old = {(run.env, run.method, run.seed): run for run in load_runs([old_root])}
+    new = load_runs([new_root])
+    if not new:
+        fail(f"--compare-grids: {new_root} holds no completed run")
+    results = []
+    for run in new:
+        name = f"{run.env}/{run.method}/seed{run.seed}"
+        if (run.env, run.method, run.seed) not in old:
+            print(f"{name}: MISSING from {old_root}")
+            results.append(False)
+            continue
+        results.append(compare_rows(name, untimed(old[run.env, run.method, run.seed].rows), untimed(run.rows)))
+    return all(results)
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", help="a new dir for the runs")
     parser.add_argument("--compare", nargs=2, metavar=("BEFORE", "AFTER"))
+    parser.add_argument("--compare-grids", nargs=2, metavar=("OLD_ROOT", "NEW_ROOT"))
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
+    if args.compare_grids:
+        sys.exit(0 if compare_grids(*args.compare_grids) else 1)
     if args.compare:
         for folder in args.compare:  # both sets whole, before a line is printed
             missing = [name for name in RUNS if not os.path.isfile(os.path.join(folder, name, "metrics.jsonl"))]

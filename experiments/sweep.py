@@ -67,6 +67,14 @@ METHODS = {
     "trac_official": "--optimizer trac-official",
     # The metric's floor: the initial policy, never trained (Adam at lr 0).
     "frozen": "--optimizer adam --learning-rate 0",
+    # The authors' TRAC's three departures, switched on in ours (control only): sigma from 1e-8, the float32 erfi, the
+    # base iterate recovered from the weights (which needs the sigma start), and all three.
+    "trac_sigma": "--optimizer trac --trac-sigma-init 1e-8",
+    "trac_erfi32": "--optimizer trac --trac-float32-erfi",
+    "trac_recover": "--optimizer trac --trac-recover-base --trac-sigma-init 1e-8",
+    "trac_departures": "--optimizer trac --trac-recover-base --trac-sigma-init 1e-8 --trac-float32-erfi",
+    # L2-init at the lr of C-CHAIN's table (Tang et al. 2025), 1e-3, where the paper's is 0.01 (control only).
+    "l2init_cchain": "--optimizer adam --learning-rate 0.001 --l2-init-coef {l2_init_coef}",
 }
 # The saved args (summary.json "args") that tell methods apart, each with its value when a method
 # leaves it alone: the scripts' defaults. A script that lacks one of them runs with its default.
@@ -82,6 +90,9 @@ METHOD_ARG_DEFAULTS = {
     "mechanic_store_delta": False,
     "trac_eps": 1e-8,
     "trac_betas": TRAC_BETAS,
+    "trac_recover_base": False,
+    "trac_sigma_init": 0.0,
+    "trac_float32_erfi": False,
 }
 # Method args whose default differs between the suites (the paper's protocol: Control's lr 0.01,
 # the vision suites' 1e-3), so that a run at its suite's default lr is plain `adam` in every suite.

@@ -481,7 +481,8 @@ def test_best_setting_is_the_highest_mean_per_env(tmp_path):
     assert "Acrobot-v1: adamw at 0.01 has the highest mean cumulative reward, -300.00 on seed(s) 1," in result.stderr
     refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac", expect_rc=2)
     assert refused.stderr.strip() == (
-        "error: --best-setting 'trac': not a method with a swept number (l2init, adamw, adam_lr, trac_lr, trac_eps)"
+        "error: --best-setting 'trac': not a method with a swept number "
+        "(l2init, adamw, adam_lr, trac_lr, trac_eps, l2init_cchain)"
     )
     refused = tool("aggregate.py", tmp_path / "runs", "--best-setting", "trac_betas", expect_rc=2)
     assert "not a method with a swept number" in refused.stderr
@@ -1244,6 +1245,27 @@ def test_reference_runs_compare_sees_a_changed_number_and_ignores_timing(tmp_pat
     result = tool("reference_runs.py", "--compare", tmp_path / "before", tmp_path / "grown")
     assert "procgen-adam: SAME (2 rows; new fields: grad_norm)" in result.stdout
     assert not reference_runs.compare(str(tmp_path / "grown"), str(tmp_path / "before"))
+
+
+def test_reference_runs_compare_grids_pairs_runs_by_env_method_and_seed(tmp_path):
+    returns = [10.0, 20.0, 30.0]
+    for seed in (1, 2):
+        write_run(tmp_path / "old", "CartPole-v1", {"optimizer": "adam"}, seed, returns)
+        write_run(tmp_path / "old", "CartPole-v1", {"optimizer": "trac"}, seed, [1.0, 2.0, 3.0], scales=[0.1] * 3)
+    # The rerun: seed 2 of adam and seed 1 of trac, with a new diagnostic; trac's last return moved.
+    write_run(tmp_path / "new", "CartPole-v1", {"optimizer": "adam"}, 2, returns, fields={"grad_norm": [1.0] * 3})
+    write_run(tmp_path / "new", "CartPole-v1", {"optimizer": "trac"}, 1, [1.0, 2.0, 3.5], scales=[0.1] * 3)
+    result = tool("reference_runs.py", "--compare-grids", tmp_path / "old", tmp_path / "new", expect_rc=1)
+    assert "CartPole-v1/adam/seed2: SAME (3 rows; new fields: grad_norm)" in result.stdout
+    assert (
+        "CartPole-v1/trac/seed1: DIFFERENT (3 vs 3 rows; first difference: row, field (2, 'episode_return'))" in result.stdout
+    )
+    assert result.stdout.count("CartPole-v1/") == 2  # the old runs that were not rerun are not listed
+    write_run(tmp_path / "more", "Acrobot-v1", {"optimizer": "adam"}, 1, returns)
+    result = tool("reference_runs.py", "--compare-grids", tmp_path / "old", tmp_path / "more", expect_rc=1)
+    assert "Acrobot-v1/adam/seed1: MISSING from" in result.stdout
+    shutil.rmtree(tmp_path / "new" / "CartPole-v1-trac-1")  # without the moved run, the rerun reproduces the old one
+    assert tool("reference_runs.py", "--compare-grids", tmp_path / "old", tmp_path / "new").returncode == 0
 
 
 def test_reset_split_splits_each_seed_at_the_others_first_update_at_zero_by_hand(tmp_path):
