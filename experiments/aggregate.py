@@ -513,15 +513,27 @@ def table1(runs: list, groups: dict, methods: list, scale: float, decimals: int,
     return "\n".join(out)
 
 
-def difference_table(runs: list, groups: dict, methods: list, scale: float, decimals: int, ours: str) -> str:
+def holm(p_values: list) -> list:
+    """Holm's step-down adjustment: the k-th smallest p times (m - k + 1), made monotone, capped at 1."""
+    order, adjusted, running = np.argsort(p_values), [0.0] * len(p_values), 0.0
+    for rank, index in enumerate(order):
+        running = max(running, min(1.0, (len(p_values) - rank) * p_values[index]))
+        adjusted[index] = running
+    return adjusted
+
+
+def difference_table(
+    runs: list, groups: dict, methods: list, scale: float, decimals: int, ours: str, with_holm: bool = False
+) -> str:
     """`ours` minus each other method, with its 95% confidence interval, under the pairing rule (see
     MIN_COMMON_SEEDS): the mean of the per-seed differences over the seeds both have and the paired t
     interval, or, with fewer than 2 common seeds, the difference of the means and Welch's interval
-    (Welch-Satterthwaite degrees of freedom). Each cell says which, and on how many seeds."""
-    others, rows, comparisons, clashes = [m for m in methods if m != ours], [], [], {}
+    (Welch-Satterthwaite degrees of freedom). Each cell says which, and on how many seeds. with_holm: then each
+    comparison's p, raw and Holm-adjusted over the table's comparisons as one family."""
+    others, rows, comparisons, clashes, tested = [m for m in methods if m != ours], [], [], {}, []
     by_seed = cumulative_sums_by_seed(groups, scale)
     for env in ordered_envs(runs):
-        row = [env]
+        row, cells = [env], []
         for other in others:
             c = (
                 NOT_COMPARED
@@ -530,11 +542,27 @@ def difference_table(runs: list, groups: dict, methods: list, scale: float, deci
             )
             if not c.test:
                 row.append("–")
+                cells.append(None)
                 continue
             comparisons.append(c)
+            cells.append(c)
             row.append(f"{c.difference:+.{decimals}f} [{c.low:+.{decimals}f}, {c.high:+.{decimals}f}] ({c.seeds_text()})")
         rows.append(row)
+        tested.append((env, cells))
     scale_text = "" if scale == 1 else f", divided by {scale:g}"
+    holm_lines = []
+    if with_holm and comparisons:
+        adjusted = dict(zip(map(id, comparisons), holm([c.p for c in comparisons])))
+        p_rows = [
+            [env, *("–" if c is None else f"{p_text(c.p)} ({p_text(adjusted[id(c)])})" for c in cells)]
+            for env, cells in tested
+        ]
+        holm_lines = [
+            "",
+            f"### {ours} against the others: p, raw (Holm-adjusted over this table's {len(comparisons)} comparisons)",
+            "",
+            markdown_table(["env", *(f"{ours} vs {m}" for m in others)], p_rows),
+        ]
     return "\n".join(
         [
             f"### {ours} minus the others: difference of cumulative rewards{scale_text} [95% "
@@ -548,6 +576,7 @@ def difference_table(runs: list, groups: dict, methods: list, scale: float, deci
             "difference of the means over all seeds and Welch's interval, scipy.stats.ttest_ind(equal_var="
             'False).confidence_interval(0.95) ("Welch, a vs b"); – where either method has fewer than 2 '
             f"seeds. The p-values follow the same rule. {comparison_note(comparisons)}" + clashes_note(clashes),
+            *holm_lines,
         ]
     )
 
@@ -823,6 +852,11 @@ def main() -> None:
         "--difference", action="store_true", help="also print --ours minus each other method, with a 95%% confidence interval"
     )
     parser.add_argument(
+        "--holm",
+        action="store_true",
+        help="with --difference: also each p, raw and Holm-adjusted over that table's comparisons",
+    )
+    parser.add_argument(
         "--scale-clips", action="store_true", help="also print how often and how long TRAC's S sat at 0 (scale_clips)"
     )
     parser.add_argument(
@@ -839,6 +873,8 @@ def main() -> None:
         help="print only '<env> <value>' lines: the best value of METHOD's swept parameter per env",
     )
     args = parser.parse_args()
+    if args.holm and not args.difference:
+        fail("--holm adjusts the p-values of --difference's table: add --difference")
     if not args.scale > 0:
         fail(f"--scale must be positive, got {args.scale}")
     if args.decimals < 0:
@@ -868,7 +904,7 @@ def main() -> None:
     if args.normalized:
         print("\n" + normalized)
     if args.difference:
-        print("\n" + difference_table(runs, groups, methods, args.scale, args.decimals, args.ours))
+        print("\n" + difference_table(runs, groups, methods, args.scale, args.decimals, args.ours, args.holm))
     if args.per_task:
         print("\n" + per_task_tables(runs, groups, methods, args.decimals))
     if args.scale_clips:

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 from scipy import stats
 
-from aggregate import load_runs, task_mean_returns
+from aggregate import holm, load_runs, task_mean_returns
 
 
 def task_games_and_means(rows: list) -> list:
@@ -40,15 +40,6 @@ def visits(runs: list) -> dict:
             if len(means) >= 2:
                 pairs.setdefault((run.method, game), {})[run.seed] = (means[0], means[1])
     return pairs
-
-
-def holm(p_values: list) -> list:
-    """Holm's step-down adjustment: the k-th smallest p times (m - k + 1), made monotone, capped at 1."""
-    order, adjusted, running = np.argsort(p_values), [0.0] * len(p_values), 0.0
-    for rank, index in enumerate(order):
-        running = max(running, min(1.0, (len(p_values) - rank) * p_values[index]))
-        adjusted[index] = running
-    return adjusted
 
 
 def table(pairs: dict, methods: list, decimals: int) -> str:

@@ -406,6 +406,17 @@ def test_difference_table_pairs_by_seed_by_hand(hand_made_runs):
     assert rows["CartPole-v1"][1] == "+176.00 [+150.59, +201.41] (paired, 2 seeds of 3 vs 2)"
     assert rows["Acrobot-v1"][1] == "–"  # no crelu runs there
     assert "ttest_rel(...).confidence_interval(0.95)" in out
+    # --holm: each p, raw and Holm-adjusted over the table's comparisons as one family.
+    out = tool("aggregate.py", hand_made_runs, "--methods", "adam,trac,crelu", "--difference", "--holm").stdout
+    header, p_rows = markdown_rows(out, "### trac against the others: p, raw (Holm-adjusted over this table's")
+    assert header == ["trac vs adam", "trac vs crelu"] and p_rows["Acrobot-v1"][1] == "–"
+    cells = [p_rows[env][column] for env in p_rows for column in (0, 1) if p_rows[env][column] != "–"]
+    raw, adjusted = zip(*(map(float, re.fullmatch(r"(\S+) \((\S+)\)", text).groups()) for text in cells))
+    assert f"over this table's {len(cells)} comparisons" in out and len(cells) >= 3
+    # both printed to 3 significant digits
+    assert adjusted == pytest.approx(aggregate.holm(list(raw)), rel=1e-2)
+    assert min(adjusted) == pytest.approx(len(cells) * min(raw), rel=1e-2)
+    assert "--holm adjusts the p-values of --difference" in tool("aggregate.py", hand_made_runs, "--holm", expect_rc=2).stderr
 
 
 def welch_by_formula(a, b):
