@@ -1,6 +1,7 @@
-"""benchmarks/: bench_trac_step.py end to end at a few steps (its fresh processes and its table), and
-gpu_check.py's CPU mode, which CI runs so that the GPU check cannot rot."""
+"""benchmarks/: bench_trac_step.py end to end at a few steps (its fresh processes and its table),
+gpu_check.py's CPU mode, which CI runs so that the GPU check cannot rot, and trac_implementations.py at tiny sizes."""
 
+import json
 import os
 import re
 import subprocess
@@ -11,6 +12,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "benchmarks", "bench_trac_step.py")
+IMPLEMENTATIONS = os.path.join(ROOT, "benchmarks", "trac_implementations.py")
 SPREAD = re.compile(r"^(\d+\.\d+)x? \[(\d+\.\d+)-(\d+\.\d+)\]$")
 
 
@@ -72,3 +74,37 @@ def test_gpu_check_refuses_without_a_gpu():
         [sys.executable, os.path.join(ROOT, "benchmarks", "gpu_check.py")], capture_output=True, text=True, timeout=120
     )
     assert done.returncode == 2 and "torch sees no CUDA device; use --quick" in done.stderr
+
+
+def test_trac_implementations_compares_ours_with_the_authors_package(tmp_path):
+    """pytorch-optimizer is hidden (CI installs requirements.txt, which lacks it), so the test is the same everywhere."""
+    hide = "import runpy, sys; sys.modules['pytorch_optimizer'] = None; sys.argv = sys.argv[1:]; "
+    hide += "runpy.run_path(sys.argv[0], run_name='__main__')"
+    flags = ["--synthetic-steps", "40", "--shift-every", "20", "--real-steps", "30", "--updates-per-task", "2"]
+    flags += ["--round-trip", "10,10", "--every", "20", "--json", str(tmp_path / "numbers.json")]
+    done = subprocess.run([sys.executable, "-c", hide, IMPLEMENTATIONS, *flags], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "pytorch-optimizer not installed" in done.stderr and "### State-dict round trip" in done.stdout
+    numbers = json.loads((tmp_path / "numbers.json").read_text())
+    assert numbers["versions"]["trac-optimizer"] == "0.0.2" and numbers["versions"]["pytorch-optimizer"] is None
+    assert set(numbers["sequences"]) == {"synthetic", "quadratic", "real"}
+    for name, sequence in numbers["sequences"].items():
+        # ours replayed open loop lands where its closed loop did, and that where the recording PPO run did
+        assert all(value is True for key, value in sequence["checks"].items() if key != "ppo_updates"), name
+        scales = sequence["open_loop"]["scale"]
+        ours, theirs = scales["ours"], scales["trac-optimizer"]
+        assert ours[0] == 0.0 and 0 < theirs[0] < 2e-7  # S_1: h_1 = 0 for ours; theirs from sigma's start at 1e-8
+        assert abs(ours[1] - theirs[1]) < 1e-5 * abs(ours[1])  # S_2, from the first non-zero h: 6 eps in magnitude in both
+        assert len(ours) == sequence["steps"] == (30 if name == "real" else 40)
+        variants = sequence["variants"]
+        assert variants["paper"]["ours"]["median_rel_scale"] < 1e-5  # the rewrite without switches is our arithmetic
+        assert variants["all three"]["trac-optimizer"]["median_rel_scale"] < 1e-2  # with all three, the package's
+        assert set(scales["recover"]) == {0.0}  # recovering the base iterate with sigma at 0: S never leaves 0
+    assert numbers["sequences"]["quadratic"]["closed_loop"]["summary"]["ours"]["first_after_step_1"] is not None
+    trips = {(row["sequence"], row["implementation"], row["via"]): row for row in numbers["round_trip"]}
+    for name in numbers["sequences"]:
+        assert trips[(name, "ours", "state_dict()")]["exact"] and trips[(name, "ours", "state_dict()")]["grad_enabled_after"]
+        package = trips[(name, "trac-optimizer", "state_dict()")]
+        assert package["loaded"] and package["error"].startswith("KeyError") and package["grad_enabled_after"] is False
+        assert trips[(name, "trac-optimizer", "the scripts' optimizer_state")]["exact"]
+    assert abs(numbers["base_step_order"]["trac-optimizer"]["ratio"] - 1) < 1e-3  # S scales its base step
