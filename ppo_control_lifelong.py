@@ -214,8 +214,8 @@ def validate_args(args: Args) -> None:
 
 def memory_needs(args: Args) -> dict:
     """{the flags behind a size: about the bytes it needs}, for a refusal before a run that cannot fit."""
-    # A LunarLander env holds ~100 KiB (CartPole, Acrobot, MountainCar 3-4), a rollout row of one env ~100 bytes, kept a few times
-    # over by the update, a task's offsets and counters 1 KiB.
+    # A LunarLander env holds ~100 KiB (CartPole, Acrobot, MountainCar 3-4), a rollout row of one env ~100 bytes, kept a
+    # few times over by the update, a task's offsets and counters 1 KiB.
     horizon, horizon_flag = (
         (args.num_steps, "--num-steps") if args.num_steps else (args.max_episode_steps, "--max-episode-steps")
     )
