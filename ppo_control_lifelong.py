@@ -116,7 +116,7 @@ class Args:
     layer_norm: bool = False
     """LayerNorm before each hidden activation"""
     l2_init_coef: float = 0.0
-    """add coef * sum ||theta - theta_init||^2 to the loss (theta_init: the weights when the optimizer was last built)"""
+    """add coef * sum ||theta - theta_init||^2 to the loss (theta_init: the weights the trained networks started from)"""
     weight_decay: float = 0.0
     """decoupled weight decay (AdamW; TRAC(AdamW) with trac)"""
     reset_on_shift: bool = False
@@ -326,49 +326,10 @@ def make_optimizer(agent: Agent, args: Args, use_trac: bool, warmed_up=None):
 
 def our_trac(base, args: Args) -> TRAC:
     """trac.py's TRAC around `base`, or, with any of --trac-recover-base, --trac-sigma-init, --trac-float32-erfi, the
-    variant below with those of the authors' departures switched on."""
+    variant after main() with those of the authors' departures switched on."""
     if args.trac_recover_base or args.trac_sigma_init != 0 or args.trac_float32_erfi:
         return TRACWithPackageDepartures(base, args)
     return TRAC(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
-
-
-class TRACWithPackageDepartures(TRAC):
-    """Our TRAC with any of the three ways the authors' TRAC (trac-optimizer 0.0.2) departs from it switched on, to test
-    which of them moves a run's outcome (trac.py's docstring lists them): the base iterate recovered from the weights,
-    sigma starting above 0, and erfi in float32. It reads TRAC's internals: a study, not an API."""
-
-    def __init__(self, base, args: Args):
-        self.recover_base, self.sigma_init = args.trac_recover_base, args.trac_sigma_init
-        self.float32_erfi = args.trac_float32_erfi
-        super().__init__(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
-
-    def reset_reference(self):
-        super().reset_reference()
-        self._sigma = [self.sigma_init] * len(self.betas)  # Alg. 2's sigma_j, from sigma_init instead of 0
-
-    def step(self, closure=None):
-        # the package's base iterate, from the weights: theta_base_t - theta_ref = (theta_t - theta_ref) / (S_t + eps), in
-        # the weights' dtype; it shrinks the base iterate while S ~ eps, and a clip (theta_t = theta_ref) discards it
-        if self.recover_base:
-            denominator = self._scale + self.eps
-            for block in self._blocks:
-                torch.sub(block.theta, block.ref, out=block.delta)
-                block.delta.div_(denominator) if denominator != 0 else block.delta.zero_()
-                if block.base is not None:  # a base that steps a stored theta_base (weight decay) steps the recovered one
-                    torch.add(block.ref, block.delta, out=block.base)
-        return super().step(closure)
-
-    def _update_tuners(self, h):
-        super()._update_tuners(h)  # v and sigma in float64, as ours
-        if self.float32_erfi:  # step 3's outputs again, each erfi through the package's float32 approximation
-            from trac_optimizer.trac import erfi as float32_erfi
-
-            arguments = [
-                min(max(sigma_j / (math.sqrt(2.0 * v_j) + self.eps), -MAX_ERFI_ARG), MAX_ERFI_ARG)
-                for sigma_j, v_j in zip(self._sigma, self._v)
-            ]  # clipped as ours: the package's erfi overflows near 9.57
-            gain = self.eps / float(float32_erfi(torch.tensor(1.0 / math.sqrt(2.0))))
-            self._scale = gain * float(float32_erfi(torch.tensor(arguments, dtype=torch.float32)).double().sum())
 
 
 # The two baseline packages, Mechanic and the authors' TRAC: the class make_optimizer builds for the latter, the S that
@@ -672,6 +633,47 @@ def main():
         for env in envs:
             env.close()
     sys.exit(run.exit_code)
+
+
+# The authors' TRAC's departures from ours, switched on one at a time in ours by --trac-recover-base, --trac-sigma-init
+# and --trac-float32-erfi: a study of which of them moves a run to the package's outcome (issue 56), not part of PPO.
+class TRACWithPackageDepartures(TRAC):
+    """Our TRAC with any of the three ways the authors' TRAC (trac-optimizer 0.0.2) departs from it switched on, to test
+    which of them moves a run's outcome (trac.py's docstring lists them): the base iterate recovered from the weights,
+    sigma starting above 0, and erfi in float32. It reads TRAC's internals: a study, not an API."""
+
+    def __init__(self, base, args: Args):
+        self.recover_base, self.sigma_init = args.trac_recover_base, args.trac_sigma_init
+        self.float32_erfi = args.trac_float32_erfi
+        super().__init__(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
+
+    def reset_reference(self):
+        super().reset_reference()
+        self._sigma = [self.sigma_init] * len(self.betas)  # Alg. 2's sigma_j, from sigma_init instead of 0
+
+    def step(self, closure=None):
+        # the package's base iterate, from the weights: theta_base_t - theta_ref = (theta_t - theta_ref) / (S_t + eps), in
+        # the weights' dtype; it shrinks the base iterate while S ~ eps, and a clip (theta_t = theta_ref) discards it
+        if self.recover_base:
+            denominator = self._scale + self.eps
+            for block in self._blocks:
+                torch.sub(block.theta, block.ref, out=block.delta)
+                block.delta.div_(denominator) if denominator != 0 else block.delta.zero_()
+                if block.base is not None:  # a base that steps a stored theta_base (weight decay) steps the recovered one
+                    torch.add(block.ref, block.delta, out=block.base)
+        return super().step(closure)
+
+    def _update_tuners(self, h):
+        super()._update_tuners(h)  # v and sigma in float64, as ours
+        if self.float32_erfi:  # step 3's outputs again, each erfi through the package's float32 approximation
+            from trac_optimizer.trac import erfi as float32_erfi
+
+            arguments = [
+                min(max(sigma_j / (math.sqrt(2.0 * v_j) + self.eps), -MAX_ERFI_ARG), MAX_ERFI_ARG)
+                for sigma_j, v_j in zip(self._sigma, self._v)
+            ]  # clipped as ours: the package's erfi overflows near 9.57
+            gain = self.eps / float(float32_erfi(torch.tensor(1.0 / math.sqrt(2.0))))
+            self._scale = gain * float(float32_erfi(torch.tensor(arguments, dtype=torch.float32)).double().sum())
 
 
 # Plasticity diagnostics, which main() logs once per update, after it, on a fixed subsample of its batch: a plain

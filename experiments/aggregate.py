@@ -654,14 +654,14 @@ def metric_values(run: Run, metric: str) -> np.ndarray:
     return np.array([row[metric] if is_number(row.get(metric)) else np.nan for row in run.rows], dtype=float)
 
 
-def metric_table(runs: list, groups: dict, methods: list, metric: str) -> str:
-    """One row per env: each run's mean of the field `metric` over its updates that hold it, then mean ± standard
-    error over those runs (– where no run of the method holds it)."""
-    rows = []
+def metric_table(runs: list, groups: dict, methods: list, metric: str, updates: tuple = None) -> str:
+    """One row per env: each run's mean of the field `metric` over its updates that hold it (those from updates[0] to
+    updates[1] only, if given), then mean ± standard error over those runs (– where no run of the method holds it)."""
+    rows, first, last = [], *(updates or (1, None))
     for env in ordered_envs(runs):
         row = [env]
         for method in methods:
-            curves = [metric_values(run, metric) for run in groups.get((env, method), [])]
+            curves = [metric_values(run, metric)[first - 1 : last] for run in groups.get((env, method), [])]
             means = [float(np.mean(curve[~np.isnan(curve)])) for curve in curves if not np.isnan(curve).all()]
             if not means:
                 row.append("–")
@@ -669,9 +669,10 @@ def metric_table(runs: list, groups: dict, methods: list, metric: str) -> str:
             mean, se = mean_se(means)
             row.append(f"{mean:.4g}" + ("" if math.isnan(se) else f" ± {se:.2g}") + f" ({len(means)})")
         rows.append(row)
+    window = "" if updates is None else f" {first}-{last}"
     return "\n".join(
         [
-            f"### {metric}: mean over a run's updates, mean ± standard error over seeds (number of seeds)",
+            f"### {metric}: mean over a run's updates{window}, mean ± standard error over seeds (number of seeds)",
             "",
             markdown_table(["env", *methods], rows),
             "",
@@ -868,11 +869,24 @@ def main() -> None:
         "its mean over each run's updates (repeatable)",
     )
     parser.add_argument(
+        "--updates",
+        metavar="FIRST-LAST",
+        help="with --metric: average each run's field over these updates only, e.g. 1-200 (the first Control task)",
+    )
+    parser.add_argument(
         "--best-setting",
         metavar="METHOD",
         help="print only '<env> <value>' lines: the best value of METHOD's swept parameter per env",
     )
     args = parser.parse_args()
+    updates = None
+    if args.updates is not None:
+        first, _, last = args.updates.partition("-")
+        if not (first.isdigit() and last.isdigit() and 1 <= int(first) <= int(last)):
+            fail(f"--updates {args.updates!r}: write two update numbers FIRST-LAST with 1 <= FIRST <= LAST, e.g. 1-200")
+        if not args.metric:
+            fail("--updates picks the updates that --metric averages: add --metric")
+        updates = (int(first), int(last))
     if args.holm and not args.difference:
         fail("--holm adjusts the p-values of --difference's table: add --difference")
     if not args.scale > 0:
@@ -910,7 +924,7 @@ def main() -> None:
     if args.scale_clips:
         print("\n" + scale_clips_table(runs, groups, methods))
     for metric in dict.fromkeys(args.metric):
-        print("\n" + metric_table(runs, groups, methods, metric))
+        print("\n" + metric_table(runs, groups, methods, metric, updates))
 
 
 if __name__ == "__main__":

@@ -77,6 +77,10 @@ $S --envs LunarLander-v3 $OUT --methods trac_official --seeds 11-20
 # root; `experiments/reference_runs.py --compare-grids results/control runs/control-diagnostics` must find every old
 # field equal (a reproduction check of the committed runs) before their rows replace the committed ones.
 $S $ALL --out runs/control-diagnostics --methods adam,trac --seeds 1-5
+# and Adam at each env's best lr (the page reads its diagnostics beside those of Adam at 0.01 and TRAC)
+.venv/bin/python experiments/aggregate.py results/control --best-setting adam_lr | while read -r env lr; do
+    $S --envs "$env" --out runs/control-diagnostics --methods adam_lr --learning-rate "$lr" --seeds 1-5 < /dev/null
+done
 # Issue 56 (1): which of the authors' three departures moves ours to their outcome on LunarLander, seeds 1-20 as the
 # package has: the sigma start alone, the float32 erfi alone, the recovered base iterate (it needs the sigma start:
 # from sigma 0 it stays at 0), then all three (a check: ours with the three matches the package's S to 1e-3).

@@ -1729,6 +1729,15 @@ def test_metric_reads_any_numeric_field_of_the_rows_and_names_those_there_are_wh
     assert header == ["adam", "trac"] and rows["CartPole-v1"] == ["0.3 ± 0.1 (2)", "–"]
     _, rows = markdown_rows(result.stdout, "### grad_norm: mean over a run's updates")
     assert rows["CartPole-v1"] == ["2.6 ± 0 (2)", "2 ± 0 (2)"]  # (1 + 3 * 4) / 5: the null is left out
+    # --updates: over updates 2-4 only, adam's dormant fraction is (0.1 + 0.1 + 0.3) / 3 x seed; grad_norm's null is out.
+    result = tool("aggregate.py", runs, "--metric", "dormant_fraction_policy", "--metric", "grad_norm", "--updates", "2-4")
+    _, rows = markdown_rows(result.stdout, "### dormant_fraction_policy: mean over a run's updates 2-4")
+    assert rows["CartPole-v1"] == ["0.25 ± 0.083 (2)", "–"]  # seeds 1 and 2: 0.5/3 and 1/3
+    _, rows = markdown_rows(result.stdout, "### grad_norm: mean over a run's updates 2-4")
+    assert rows["CartPole-v1"] == ["3 ± 0 (2)", "2 ± 0 (2)"]
+    for spec, message in (("4-2", "1 <= FIRST <= LAST"), ("0-3", "1 <= FIRST <= LAST"), ("x", "FIRST-LAST")):
+        assert message in tool("aggregate.py", runs, "--metric", "grad_norm", "--updates", spec, expect_rc=2).stderr
+    assert "add --metric" in tool("aggregate.py", runs, "--updates", "1-2", expect_rc=2).stderr
     # A field that no row holds as a number (absent, or text like MinAtar's game) is refused, naming those there are.
     there = "dormant_fraction_policy, episode_return, episodes, global_step, grad_norm, sps, task, update"
     for metric in ("feature_rank", "game"):
