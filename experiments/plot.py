@@ -156,7 +156,9 @@ def save_with_legend(figure, axes: list, envs: list, methods: list, groups: dict
     lines = {line.get_label(): line for ax in axes for line in ax.get_lines()}  # each line is labelled by its method
     shown = [method for method in methods if method in lines]
     handles, labels = [lines[method] for method in shown], [seeds_label(method, groups, envs) for method in shown]
-    columns = max(1, min(len(labels), 6))
+    # as many columns as fit the figure's width: about 0.075 inch a character of small text, plus the line's handle
+    label_width = 0.075 * max(map(len, labels), default=1) + 0.6
+    columns = max(1, min(len(labels), 6, int(figure.get_figwidth() // label_width)))
     legend_rows = math.ceil(len(labels) / columns) + 1  # and the title's
     figure.legend(
         handles,
