@@ -7,8 +7,9 @@
 2. benchmarks/bench_trac_step.py on the IMPALA CNN and a 25M-parameter MLP: one TRAC step against
    Adam (default, foreach, fused) and the reference package, median over fresh processes.
 3. ppo_procgen_lifelong.py and ppo_atari_lifelong.py for a few updates with adam and with trac at the
-   paper's batch sizes (1000 and 2000 steps per update): steps per second, peak GPU memory, and the
-   share of time in env stepping, rollout inference and the update.
+   paper's batch sizes (1000 and 2000 steps per update): steps per second, peak GPU memory, the
+   share of time in env stepping, rollout inference and the update, and the plasticity diagnostics'
+   time as a share of the update's.
 4. One markdown block for the README. The exit code is non-zero if any part failed.
 """
 
@@ -98,7 +99,7 @@ def check_script(script, optimizer, device, quick, out_dir, timeout):
     except OSError:
         rows = []
     if code != 0 or not rows:
-        return False, f"| {script} | {optimizer} | failed (exit {code}): {output.strip().splitlines()[-1:]} | | | | |"
+        return False, f"| {script} | {optimizer} | failed (exit {code}): {output.strip().splitlines()[-1:]} | | | | | |"
     timed = rows[1:] or rows
     env, inference, update = (sum(row[key] for row in timed) for key in ("env_time_s", "inference_time_s", "update_time_s"))
     total = env + inference + update
@@ -106,9 +107,10 @@ def check_script(script, optimizer, device, quick, out_dir, timeout):
     memory = rows[-1].get("peak_gpu_memory_mib")
     memory_text = f"{memory / 1024:.2f} GiB" if memory is not None else "-"
     batch = rows[0]["global_step"]
+    diagnostics = sum(row["diagnostics_time_s"] for row in timed)  # computed after each update, outside its time
     return True, (
         f"| {script} | {optimizer} | {batch} | {steps / total:,.0f} | {memory_text} | {100 * env / total:.0f}% | "
-        f"{100 * inference / total:.0f}% | {100 * update / total:.0f}% |"
+        f"{100 * inference / total:.0f}% | {100 * update / total:.0f}% | {100 * diagnostics / update:.1f}% |"
     )
 
 
@@ -145,8 +147,11 @@ def main():
     print("One optimizer step, ms (median [range] over fresh processes):\n")
     print(results[1][1] + "\n")
     print("The vision scripts for a few updates at the paper's batch (the first update left out):\n")
-    print("| script | optimizer | steps per update | steps/s | peak GPU memory | env | inference | update |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| script | optimizer | steps per update | steps/s | peak GPU memory | env | inference | update | "
+        "diagnostics / update |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))
     if not ok:
         print("\nFAILED: " + "; ".join(text.splitlines()[0] for passed, text in results if not passed), file=sys.stderr)

@@ -56,7 +56,9 @@ def test_gpu_check_runs_end_to_end_on_the_cpu_with_quick():
     assert re.search(r"`tests/test_trac.py` on cpu: \d+ passed", block)
     assert re.search(r"^\| control \| 68,997 \| \d+\.\d+ \|", block, re.M)
     rows = re.findall(
-        r"^\| (ppo_\w+\.py) \| (adam|trac) \| 32 \| ([\d,]+) \| - \| (\d+)% \| (\d+)% \| (\d+)% \|$", block, re.M
+        r"^\| (ppo_\w+\.py) \| (adam|trac) \| 32 \| ([\d,]+) \| - \| (\d+)% \| (\d+)% \| (\d+)% \| (\d+\.\d)% \|$",
+        block,
+        re.M,
     )
     assert [(script, optimizer) for script, optimizer, *_ in rows] == [
         ("ppo_procgen_lifelong.py", "adam"),
@@ -64,8 +66,9 @@ def test_gpu_check_runs_end_to_end_on_the_cpu_with_quick():
         ("ppo_atari_lifelong.py", "adam"),
         ("ppo_atari_lifelong.py", "trac"),
     ]
-    for *_, sps, env, inference, update in rows:
+    for *_, sps, env, inference, update, diagnostics in rows:
         assert int(sps.replace(",", "")) > 0 and 97 <= int(env) + int(inference) + int(update) <= 103
+        assert float(diagnostics) > 0  # (at these tiny sizes it can rival the update's time: Atari's 32-frame update)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the message for machines without a GPU; a GPU runs the full check")
