@@ -643,8 +643,12 @@ class TRACWithPackageDepartures(TRAC):
     sigma starting above 0, and erfi in float32. It reads TRAC's internals: a study, not an API."""
 
     def __init__(self, base, args: Args):
-        self.recover_base, self.sigma_init = args.trac_recover_base, args.trac_sigma_init
-        self.float32_erfi = args.trac_float32_erfi
+        self.recover_base, self.sigma_init, self.float32_erfi = args.trac_recover_base, args.trac_sigma_init, None
+        if args.trac_float32_erfi:  # the package's approximation, and step 3's constant eps / erfi(1/sqrt 2) through it
+            from trac_optimizer.trac import erfi as float32_erfi
+
+            self.float32_erfi = float32_erfi
+            self.float32_gain = args.trac_eps / float(float32_erfi(torch.tensor(1.0 / math.sqrt(2.0))))
         super().__init__(base, betas=parse_betas(args.trac_betas), eps=args.trac_eps)
 
     def reset_reference(self):
@@ -665,15 +669,13 @@ class TRACWithPackageDepartures(TRAC):
 
     def _update_tuners(self, h):
         super()._update_tuners(h)  # v and sigma in float64, as ours
-        if self.float32_erfi:  # step 3's outputs again, each erfi through the package's float32 approximation
-            from trac_optimizer.trac import erfi as float32_erfi
-
+        if self.float32_erfi is not None:  # step 3's outputs again, each erfi through the package's float32 approximation
             arguments = [
                 min(max(sigma_j / (math.sqrt(2.0 * v_j) + self.eps), -MAX_ERFI_ARG), MAX_ERFI_ARG)
                 for sigma_j, v_j in zip(self._sigma, self._v)
             ]  # clipped as ours: the package's erfi overflows near 9.57
-            gain = self.eps / float(float32_erfi(torch.tensor(1.0 / math.sqrt(2.0))))
-            self._scale = gain * float(float32_erfi(torch.tensor(arguments, dtype=torch.float32)).double().sum())
+            erfis = self.float32_erfi(torch.tensor(arguments, dtype=torch.float32))
+            self._scale = self.float32_gain * float(erfis.double().sum())
 
 
 # Plasticity diagnostics, which main() logs once per update, after it, on a fixed subsample of its batch: a plain
