@@ -13,9 +13,10 @@ Three gradient sequences:
   driven by our TRAC.
 Each is fed two ways. Closed loop: every implementation takes the gradient of the same minibatch losses at its own
 weights. Open loop: the gradients our TRAC took in the closed loop, replayed to every implementation whatever its
-weights, so that a difference is the implementations' arithmetic alone. In open loop a plain rewrite of TRAC (written
-here) runs beside them with the authors' departures switched on one at a time: the base iterate recovered as
-(theta - theta_ref)/(S + eps), sigma starting at 1e-8, trac-optimizer's float32 erfi. Last, the state_dict round
+weights, so that a difference is the implementations' arithmetic alone. In open loop ours runs beside them again with
+the authors' departures switched on one at a time, as the control script's flags switch them on (the class its runs
+use): the base iterate recovered as (theta - theta_ref)/(S + eps), sigma starting at 1e-8, trac-optimizer's float32
+erfi. Last, the state_dict round
 trip: k steps, state_dict() through torch.save and torch.load(weights_only=True), a fresh model at the saved weights
 and a fresh optimizer, load_state_dict(), m more steps, against k + m steps without the break, bit for bit. Also:
 whether each package's S scales its base step (the weights backed up before the base steps), and its erfi against
@@ -42,7 +43,7 @@ from scipy.special import erfi
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import ppo_control_lifelong as script  # noqa: E402
-from trac import MAX_ERFI_ARG, TRAC  # noqa: E402
+from trac import TRAC  # noqa: E402
 
 BETAS = (0.9, 0.99, 0.999, 0.9999, 0.99999, 0.999999)
 EPS = 1e-8
@@ -76,58 +77,27 @@ def build_pytorch_optimizer(params, lr):
 
 def scale_of(name, optimizer):
     """S before the clip; 0 before the packages' first step (they make their state then)."""
-    if name == OURS or isinstance(optimizer, Variant):
+    if isinstance(optimizer, TRAC):  # ours, and the variants
         return optimizer.scale
     key = "_trac" if name == AUTHORS else "trac"
     return float(optimizer.state[key]["s"].sum()) if key in optimizer.state else 0.0
 
 
-class Variant:
-    """TRAC written out plainly with our arithmetic (float64 tuners, scipy's erfi clipped at trac.MAX_ERFI_ARG) and
-    the authors' departures as switches: `recover` reads the base iterate back as (theta - theta_ref)/(S + eps)
-    before every step, `sigma0` is sigma's start, `package_erfi` takes trac-optimizer's float32 erfi (unclipped)."""
-
-    def __init__(self, params, lr, recover=False, sigma0=0.0, package_erfi=False):
-        self.params = list(params)
-        self.reference = [p.detach().clone() for p in self.params]
-        self.displacement = [torch.zeros_like(p) for p in self.params]  # theta_base - theta_ref: Adam steps it
-        self.base = torch.optim.Adam(self.displacement, lr=lr, eps=EPS)
-        self.recover, self.package_erfi = recover, package_erfi
-        self.betas = np.array(BETAS)
-        self.v, self.sigma, self.scale = np.zeros(len(BETAS)), np.full(len(BETAS), sigma0), 0.0
-        self.gain = EPS / float(self.erfi(np.array([1.0 / math.sqrt(2.0)]))[0])
-
-    def erfi(self, x):
-        if self.package_erfi:
-            from trac_optimizer.trac import erfi as package_erfi
-
-            return package_erfi(torch.tensor(x, dtype=torch.float32)).double().numpy()
-        return erfi(np.clip(x, -MAX_ERFI_ARG, MAX_ERFI_ARG))
-
-    @torch.no_grad()
-    def step(self):
-        if self.recover:  # after a clip theta = theta_ref, so this zeroes the base iterate's displacement
-            for d, p, r in zip(self.displacement, self.params, self.reference):
-                d.copy_((p - r) / (self.scale + EPS))
-        h = sum(float(torch.dot(p.grad.reshape(-1), d.reshape(-1))) for p, d in zip(self.params, self.displacement))
-        for d, p in zip(self.displacement, self.params):
-            d.grad = p.grad
-        self.base.step()
-        self.v = self.betas**2 * self.v + h * h
-        self.sigma = self.betas * self.sigma - h
-        self.scale = self.gain * float(self.erfi(self.sigma / (np.sqrt(2.0 * self.v) + EPS)).sum())
-        for p, r, d in zip(self.params, self.reference, self.displacement):
-            p.copy_(torch.add(r, d, alpha=max(self.scale, 0.0)))
+def build_variant(departures):
+    """Our TRAC with some of the authors' departures switched on, as ppo_control_lifelong.py's --trac-recover-base,
+    --trac-sigma-init and --trac-float32-erfi build it (its TRACWithPackageDepartures; plain TRAC with none)."""
+    args = script.Args(optimizer="trac", trac_betas=",".join(map(str, BETAS)), trac_eps=EPS, **departures)
+    return lambda params, lr: script.our_trac(torch.optim.Adam(params, lr=lr, eps=EPS), args)
 
 
-# The departures each variant switches on; "paper" has none (our arithmetic again: it checks the rewrite).
+# The departures each variant switches on (the control script's flags); "paper" has none: plain TRAC, ours again.
 VARIANTS = {
     "paper": {},
-    "sigma0": {"sigma0": 1e-8},
-    "recover": {"recover": True},
-    "erfi": {"package_erfi": True},
-    "sigma0+recover": {"sigma0": 1e-8, "recover": True},
-    "all three": {"sigma0": 1e-8, "recover": True, "package_erfi": True},
+    "sigma0": {"trac_sigma_init": 1e-8},
+    "recover": {"trac_recover_base": True},  # the script refuses it alone (S stays 0), the class runs it
+    "erfi": {"trac_float32_erfi": True},
+    "sigma0+recover": {"trac_sigma_init": 1e-8, "trac_recover_base": True},
+    "all three": {"trac_sigma_init": 1e-8, "trac_recover_base": True, "trac_float32_erfi": True},
 }
 
 
@@ -301,7 +271,7 @@ def run_lockstep(builders, model0, lr, batches=None, loss=None, bank=None, varia
     weights' distances after each step; the closed loop records our gradients."""
     runners = {name: Runner(name, build, model0, lr) for name, build in builders.items()}
     for name in variants:
-        runners[name] = Runner(name, lambda params, lr, o=VARIANTS[name]: Variant(params, lr, **o), model0, lr)
+        runners[name] = Runner(name, build_variant(VARIANTS[name]), model0, lr)
     mains = list(builders)
     pairs = [(a, b) for i, a in enumerate(mains) for b in mains[i + 1 :]] + [(v, m) for v in variants for m in mains]
     steps = len(batches) if bank is None else len(bank)
@@ -492,7 +462,7 @@ def variants_table(result, mains, variants):
 
 
 def print_variants(title, rows, mains):
-    print(f"\n### {title}: the plain rewrite with the authors' departures switched on (open loop)\n")
+    print(f"\n### {title}: ours with the authors' departures switched on, the control script's flags (open loop)\n")
     header = ["variant"] + [f"rel. S vs {m}: median / max" for m in mains] + [f"final ‖w − {m}‖" for m in mains]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
@@ -533,7 +503,7 @@ def main():
             print(f"note: {package} not installed (pip install -r benchmarks/requirements.txt): left out", file=sys.stderr)
             del builders[package]
     mains = list(builders)
-    variants = list(VARIANTS) if AUTHORS in builders else [v for v, o in VARIANTS.items() if "package_erfi" not in o]
+    variants = list(VARIANTS) if AUTHORS in builders else [v for v, o in VARIANTS.items() if "trac_float32_erfi" not in o]
     print("versions: " + ", ".join(f"{n} {v or 'not installed'}" for n, v in versions.items()))
 
     out = {"versions": versions, "settings": vars(args), "sequences": {}, "round_trip": [], "base_step_order": {}}

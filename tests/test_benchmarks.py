@@ -100,7 +100,7 @@ def test_trac_implementations_compares_ours_with_the_authors_package(tmp_path):
         assert abs(ours[1] - theirs[1]) < 1e-5 * abs(ours[1])  # S_2, from the first non-zero h: 6 eps in magnitude in both
         assert len(ours) == sequence["steps"] == (30 if name == "real" else 40)
         variants = sequence["variants"]
-        assert variants["paper"]["ours"]["median_rel_scale"] < 1e-5  # the rewrite without switches is our arithmetic
+        assert variants["paper"]["ours"]["median_rel_scale"] < 1e-5  # no switch: plain TRAC, ours
         assert variants["all three"]["trac-optimizer"]["median_rel_scale"] < 1e-2  # with all three, the package's
         assert set(scales["recover"]) == {0.0}  # recovering the base iterate with sigma at 0: S never leaves 0
     assert numbers["sequences"]["quadratic"]["closed_loop"]["summary"]["ours"]["first_after_step_1"] is not None
