@@ -11,12 +11,12 @@ printed). Run dirs are found and checked as aggregate.py finds them.
 """
 
 import argparse
-import sys
 
 import numpy as np
 from scipy import stats
 
 from aggregate import holm, load_runs, task_mean_returns
+from sweep import fail
 
 
 def task_games_and_means(rows: list) -> list:
@@ -74,12 +74,12 @@ def main(argv=None) -> None:
     parser.add_argument("--decimals", type=int, default=1)
     args = parser.parse_args(argv)
     if args.decimals < 0:
-        sys.exit(print(f"error: --decimals must be at least 0, got {args.decimals}", file=sys.stderr) or 2)
+        fail(f"--decimals must be at least 0, got {args.decimals}")
     methods = [method.strip() for method in args.methods.split(",") if method.strip()]
     runs = [run for run in load_runs(args.roots) if not methods or run.method in methods]
     pairs = visits(runs)
     if not pairs:
-        sys.exit(print(f"error: no completed run under {', '.join(args.roots)} plays a game twice", file=sys.stderr) or 2)
+        fail(f"no completed run under {', '.join(args.roots)} plays a game twice")
     print(table(pairs, methods, args.decimals))
 
 
