@@ -523,15 +523,26 @@ def holm(p_values: list) -> list:
 
 
 def difference_table(
-    runs: list, groups: dict, methods: list, scale: float, decimals: int, ours: str, with_holm: bool = False
+    runs: list,
+    groups: dict,
+    methods: list,
+    scale: float,
+    decimals: int,
+    ours: str,
+    with_holm: bool = False,
+    by_seed: dict = None,
+    what: str = None,
 ) -> str:
     """`ours` minus each other method, with its 95% confidence interval, under the pairing rule (see
     MIN_COMMON_SEEDS): the mean of the per-seed differences over the seeds both have and the paired t
     interval, or, with fewer than 2 common seeds, the difference of the means and Welch's interval
     (Welch-Satterthwaite degrees of freedom). Each cell says which, and on how many seeds. with_holm: then each
-    comparison's p, raw and Holm-adjusted over the table's comparisons as one family."""
+    comparison's p, raw and Holm-adjusted over the table's comparisons as one family. The numbers compared are
+    the runs' cumulative rewards / scale, or by_seed's {(env, method): {seed: value}}, which `what` then names."""
     others, rows, comparisons, clashes, tested = [m for m in methods if m != ours], [], [], {}, []
-    by_seed = cumulative_sums_by_seed(groups, scale)
+    if by_seed is None:
+        by_seed = cumulative_sums_by_seed(groups, scale)
+        what = "difference of cumulative rewards" + ("" if scale == 1 else f", divided by {scale:g}")
     for env in ordered_envs(runs):
         row, cells = [env], []
         for other in others:
@@ -549,7 +560,6 @@ def difference_table(
             row.append(f"{c.difference:+.{decimals}f} [{c.low:+.{decimals}f}, {c.high:+.{decimals}f}] ({c.seeds_text()})")
         rows.append(row)
         tested.append((env, cells))
-    scale_text = "" if scale == 1 else f", divided by {scale:g}"
     holm_lines = []
     if with_holm and comparisons:
         adjusted = dict(zip(map(id, comparisons), holm([c.p for c in comparisons])))
@@ -565,8 +575,7 @@ def difference_table(
         ]
     return "\n".join(
         [
-            f"### {ours} minus the others: difference of cumulative rewards{scale_text} [95% "
-            "confidence interval] (test, seeds)",
+            f"### {ours} minus the others: {what} [95% confidence interval] (test, seeds)",
             "",
             markdown_table(["env", *(f"{ours} - {m}" for m in others)], rows),
             "",
@@ -654,15 +663,28 @@ def metric_values(run: Run, metric: str) -> np.ndarray:
     return np.array([row[metric] if is_number(row.get(metric)) else np.nan for row in run.rows], dtype=float)
 
 
+def metric_means_by_seed(groups: dict, metric: str, updates: tuple = None) -> dict:
+    """{(env, method): {seed: the run's mean of the field `metric` over its updates that hold it}} (those from
+    updates[0] to updates[1] only, if given; a run none of whose rows there holds it is left out)."""
+    first, last = updates or (1, None)
+    by_seed = {}
+    for key, members in groups.items():
+        curves = {run.seed: metric_values(run, metric)[first - 1 : last] for run in members}
+        means = {seed: float(np.mean(c[~np.isnan(c)])) for seed, c in curves.items() if not np.isnan(c).all()}
+        if means:
+            by_seed[key] = means
+    return by_seed
+
+
 def metric_table(runs: list, groups: dict, methods: list, metric: str, updates: tuple = None) -> str:
     """One row per env: each run's mean of the field `metric` over its updates that hold it (those from updates[0] to
     updates[1] only, if given), then mean ± standard error over those runs (– where no run of the method holds it)."""
-    rows, first, last = [], *(updates or (1, None))
+    rows, (first, last) = [], updates or (1, None)
+    by_seed = metric_means_by_seed(groups, metric, updates)
     for env in ordered_envs(runs):
         row = [env]
         for method in methods:
-            curves = [metric_values(run, metric)[first - 1 : last] for run in groups.get((env, method), [])]
-            means = [float(np.mean(curve[~np.isnan(curve)])) for curve in curves if not np.isnan(curve).all()]
+            means = list(by_seed.get((env, method), {}).values())
             if not means:
                 row.append("–")
                 continue
@@ -850,7 +872,10 @@ def main() -> None:
         "--normalized", action="store_true", help="also print the mean normalized reward (the paper's TRAC vs Mechanic table)"
     )
     parser.add_argument(
-        "--difference", action="store_true", help="also print --ours minus each other method, with a 95%% confidence interval"
+        "--difference",
+        action="store_true",
+        help="also print --ours minus each other method, with a 95%% confidence interval (of the cumulative "
+        "reward, and of each --metric's run means)",
     )
     parser.add_argument(
         "--holm",
@@ -925,6 +950,12 @@ def main() -> None:
         print("\n" + scale_clips_table(runs, groups, methods))
     for metric in dict.fromkeys(args.metric):
         print("\n" + metric_table(runs, groups, methods, metric, updates))
+        if args.difference:
+            window = "" if updates is None else f" over updates {updates[0]}-{updates[1]}"
+            by_seed = metric_means_by_seed(groups, metric, updates)
+            what = f"difference of the runs' mean {metric}{window}"
+            table = difference_table(runs, groups, methods, 1, args.decimals, args.ours, args.holm, by_seed, what)
+            print("\n" + table)
 
 
 if __name__ == "__main__":

@@ -1722,19 +1722,30 @@ def test_metric_reads_any_numeric_field_of_the_rows_and_names_those_there_are_wh
         dormant = [0.1 * seed] * 3 + [0.3 * seed] * 3  # a run's mean: 0.2 at seed 1, 0.4 at seed 2
         fields = {"dormant_fraction_policy": dormant, "grad_norm": [1.0, None, 3.0, 3.0, 3.0, 3.0], "game": ["Breakout"] * 6}
         write_run(runs, "CartPole-v1", ADAM, seed, [10] * 6, fields=fields)
-        write_run(runs, "CartPole-v1", TRAC, seed, [20] * 6, fields={"grad_norm": [2.0] * 6})
+        write_run(runs, "CartPole-v1", TRAC, seed, [20] * 6, fields={"grad_norm": [0.5 + seed] * 6})  # 1.5, 2.5
     result = tool("aggregate.py", runs, "--metric", "dormant_fraction_policy", "--metric", "grad_norm")
     header, rows = markdown_rows(result.stdout, "### dormant_fraction_policy: mean over a run's updates")
     # adam: the seeds' means 0.2 and 0.4, standard error 0.1; trac's runs do not log it.
     assert header == ["adam", "trac"] and rows["CartPole-v1"] == ["0.3 ± 0.1 (2)", "–"]
     _, rows = markdown_rows(result.stdout, "### grad_norm: mean over a run's updates")
-    assert rows["CartPole-v1"] == ["2.6 ± 0 (2)", "2 ± 0 (2)"]  # (1 + 3 * 4) / 5: the null is left out
+    assert rows["CartPole-v1"] == ["2.6 ± 0 (2)", "2 ± 0.5 (2)"]  # (1 + 3 * 4) / 5: the null is left out
     # --updates: over updates 2-4 only, adam's dormant fraction is (0.1 + 0.1 + 0.3) / 3 x seed; grad_norm's null is out.
     result = tool("aggregate.py", runs, "--metric", "dormant_fraction_policy", "--metric", "grad_norm", "--updates", "2-4")
     _, rows = markdown_rows(result.stdout, "### dormant_fraction_policy: mean over a run's updates 2-4")
     assert rows["CartPole-v1"] == ["0.25 ± 0.083 (2)", "–"]  # seeds 1 and 2: 0.5/3 and 1/3
     _, rows = markdown_rows(result.stdout, "### grad_norm: mean over a run's updates 2-4")
-    assert rows["CartPole-v1"] == ["3 ± 0 (2)", "2 ± 0 (2)"]
+    assert rows["CartPole-v1"] == ["3 ± 0 (2)", "2 ± 0.5 (2)"]
+    # --difference: trac minus adam of the runs' means, paired by seed as the cumulative reward is: -1.1 and -0.1, mean
+    # -0.6, standard error 0.5, t(0.975, 1) = 12.706; the field no trac run logs is not compared.
+    both = ("--metric", "grad_norm", "--metric", "dormant_fraction_policy")
+    result = tool("aggregate.py", runs, *both, "--difference", "--holm")
+    header, rows = markdown_rows(result.stdout, "### trac minus the others: difference of the runs' mean grad_norm [95%")
+    assert header == ["trac - adam"] and rows["CartPole-v1"] == ["-0.60 [-6.95, +5.75] (paired, 2 seeds)"]
+    _, rows = markdown_rows(result.stdout, "### trac minus the others: difference of the runs' mean dormant_fraction_policy")
+    assert rows["CartPole-v1"] == ["–"]
+    result = tool("aggregate.py", runs, "--metric", "grad_norm", "--updates", "1-1", "--difference")
+    _, rows = markdown_rows(result.stdout, "### trac minus the others: difference of the runs' mean grad_norm over updates 1")
+    assert rows["CartPole-v1"] == ["+1.00 [-5.35, +7.35] (paired, 2 seeds)"]  # 1.5 - 1 and 2.5 - 1
     for spec, message in (("4-2", "1 <= FIRST <= LAST"), ("0-3", "1 <= FIRST <= LAST"), ("x", "FIRST-LAST")):
         assert message in tool("aggregate.py", runs, "--metric", "grad_norm", "--updates", spec, expect_rc=2).stderr
     assert "add --metric" in tool("aggregate.py", runs, "--updates", "1-2", expect_rc=2).stderr
