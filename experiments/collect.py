@@ -10,6 +10,12 @@ has the same bytes is counted apart and not rewritten; a <dst> run dir that hold
 run, or the same one rerun) is never replaced: the command refuses, in one line and before copying
 anything, naming it. The copies hold no path of this machine, so a later `sweep.py --out <dst>` with the same
 grid skips them as completed and runs only the rest.
+
+    python experiments/collect.py runs/control-diagnostics results/control --replace-reproduced
+
+replaces a copy in <dst> with the rerun of the same run only where the rerun reproduces it: every field of every
+metrics row of the copy in <dst> holds the same value in the rerun's (timing fields aside; the rerun may add fields,
+such as new diagnostics), as `reference_runs.py --compare-grids` checks. Any other copy is still refused.
 """
 
 import argparse
@@ -20,12 +26,15 @@ import os
 import sys
 import tempfile
 
+from aggregate import RunFileError, read_metrics
+from reference_runs import reproduces
 from sweep import SummaryError, fail, read_summary
 
 
-def plan(src_dir: str, dst_dir: str) -> tuple:
+def plan(src_dir: str, dst_dir: str, replace_reproduced: bool = False) -> tuple:
     """(what a run dir is, the files its copy holds): "copy", "unchanged" (<dst> already holds the same
-    bytes), "different" (<dst> holds another copy), "already collected", "incomplete"."""
+    bytes), "different" (<dst> holds another copy), "reproduced" (with replace_reproduced: <dst> holds a copy whose
+    metrics rows this run reproduces), "already collected", "incomplete"."""
     try:
         summary = read_summary(src_dir)
     except SummaryError:
@@ -55,7 +64,18 @@ def plan(src_dir: str, dst_dir: str) -> tuple:
     ]
     if [read_bytes(os.path.join(dst_dir, name)) for name in files] == list(files.values()):
         return "unchanged", files
-    return ("different" if any(data is not None for data in found) else "copy"), files
+    if not any(data is not None for data in found):
+        return "copy", files
+    old_metrics = os.path.join(dst_dir, "metrics.jsonl.gz")
+    if replace_reproduced and found[2] is None and found[3] is None and os.path.isfile(old_metrics):
+        try:
+            old_rows = read_metrics(old_metrics)
+        except RunFileError:  # a damaged copy is not one this run reproduces
+            old_rows = None
+        with open(metrics) as f:
+            if old_rows is not None and reproduces(old_rows, [json.loads(line) for line in f]):
+                return "reproduced", files
+    return "different", files
 
 
 def unwritable(dst_dir: str, names, checked: dict):
@@ -98,30 +118,36 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("src", help="a sweep's --out")
     parser.add_argument("dst", help="the results tree (a path relative to the repo root)")
+    parser.add_argument(
+        "--replace-reproduced",
+        action="store_true",
+        help="replace a copy in dst whose every metrics field the rerun holds with the same value (timing aside)",
+    )
     args = parser.parse_args()
     if not os.path.isdir(args.src):
         fail(f"{args.src} is not a folder")
     if os.path.lexists(args.dst) and not os.path.isdir(args.dst):
         fail(f"{args.dst} is a file, not a folder")
-    counts, plans = {"copied": 0, "unchanged": 0, "already collected": 0, "incomplete": 0}, []
+    counts, plans = {"copied": 0, "reproduced": 0, "unchanged": 0, "already collected": 0, "incomplete": 0}, []
     for path, dirs, files in sorted(os.walk(args.src)):
         dirs.sort()
         if "summary.json" in files:
             dst_dir = os.path.join(args.dst, os.path.relpath(path, args.src))
-            plans.append((path, dst_dir, *plan(path, dst_dir)))
+            plans.append((path, dst_dir, *plan(path, dst_dir, args.replace_reproduced)))
     different = [(src_dir, dst_dir) for src_dir, dst_dir, state, _ in plans if state == "different"]
     if different:
         more = f" (and {len(different) - 1} more)" if len(different) > 1 else ""
         fail(
             f"{different[0][1]} already holds another copy of a run than {different[0][0]}{more}: "
             "nothing copied; move it away to replace it"
+            + ("" if args.replace_reproduced else " (or --replace-reproduced, if this is a rerun of it)")
         )
     # Every copy's place is checked before the first is written: a failure halfway would leave part of a sweep copied.
     checked = {}
     blocked = [
         (dst_dir, why)
         for _, dst_dir, state, files in plans
-        if state == "copy"
+        if state in ("copy", "reproduced")
         for why in [unwritable(dst_dir, files, checked)]
         if why
     ]
@@ -129,11 +155,12 @@ def main() -> int:
         more = f" (and {len(blocked) - 1} more)" if len(blocked) > 1 else ""
         fail(f"cannot copy into {blocked[0][0]}: {blocked[0][1]}{more}; nothing copied")
     for src_dir, dst_dir, state, files in plans:
-        if state == "copy":
+        if state in ("copy", "reproduced"):
             write(dst_dir, files)
         counts["copied" if state == "copy" else state] += 1
+    replaced = f" ({counts['reproduced']} more replaced the copies they reproduce)" if args.replace_reproduced else ""
     print(
-        f"collect: {counts['copied']} completed runs copied into {args.dst}; {counts['unchanged']} already there "
+        f"collect: {counts['copied']} completed runs copied into {args.dst}{replaced}; {counts['unchanged']} already there "
         f"unchanged, {counts['already collected']} already collected and {counts['incomplete']} not completed, "
         "left out"
     )

@@ -75,7 +75,8 @@ $S --envs LunarLander-v3,CartPole-v1 $OUT --methods frozen --seeds 6-10
 $S --envs LunarLander-v3 $OUT --methods trac_official --seeds 11-20
 # Issue 58 (2): adam and trac at seeds 1-5 again, now with the plasticity diagnostics in their rows, into a working
 # root; `experiments/reference_runs.py --compare-grids results/control runs/control-diagnostics` must find every old
-# field equal (a reproduction check of the committed runs) before their rows replace the committed ones.
+# field equal (a reproduction check of the committed runs) before their rows replace the committed ones
+# (`experiments/collect.py runs/control-diagnostics results/control --replace-reproduced`, which checks it again).
 $S $ALL --out runs/control-diagnostics --methods adam,trac --seeds 1-5
 # and Adam at each env's best lr (the page reads its diagnostics beside those of Adam at 0.01 and TRAC)
 .venv/bin/python experiments/aggregate.py results/control --best-setting adam_lr | while read -r env lr; do

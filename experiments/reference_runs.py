@@ -72,9 +72,20 @@ def untimed_rows(run_dir: str) -> list:
         return untimed([json.loads(line) for line in f])
 
 
+def first_difference(a: list, b: list):
+    """(row, field) of the first field of the rows `a` that `b`'s rows lack or hold with another value, or None."""
+    return next(((i, k) for i, (x, y) in enumerate(zip(a, b)) for k in x if k not in y or x[k] != y[k]), None)
+
+
+def reproduces(a: list, b: list) -> bool:
+    """Whether the rows `b` hold every field of the rows `a` with the same value, timing fields aside (`b` may add some)."""
+    a, b = untimed(a), untimed(b)
+    return len(a) == len(b) and first_difference(a, b) is None
+
+
 def compare_rows(name: str, a: list, b: list) -> bool:
     """Every field of the rows `a` must be in `b`'s with the same value; fields only `b` has are new ones, named."""
-    diff = next(((i, k) for i, (x, y) in enumerate(zip(a, b)) for k in x if k not in y or x[k] != y[k]), None)
+    diff = first_difference(a, b)
     added = sorted({k for y in b for k in y} - {k for x in a for k in x})
     if len(a) != len(b) or diff:
         print(f"{name}: DIFFERENT ({len(a)} vs {len(b)} rows; first difference: row, field {diff})")

@@ -1086,10 +1086,29 @@ def test_collect_refuses_to_replace_another_copy_of_a_run(tmp_path):
     write_run(src, "CartPole-v1", ADAM, 2, [1, 2, 3])
     result = tool("collect.py", src, tmp_path / "dst", expect_rc=2)
     assert result.stdout == "" and result.stderr == (
-        f"error: {copy} already holds another copy of a run than {run_dir}: nothing copied; move it away to replace it\n"
+        f"error: {copy} already holds another copy of a run than {run_dir}: nothing copied; move it away to replace it"
+        " (or --replace-reproduced, if this is a rerun of it)\n"
     )
     assert {path.name: path.read_bytes() for path in copy.iterdir()} == before
     assert sorted(path.name for path in (tmp_path / "dst").iterdir()) == [copy.name]
+    # --replace-reproduced: a rerun whose rows hold every old field with the same value (its sps aside, a diagnostic
+    # added) replaces the copy; one with an old field changed is still refused, and nothing is copied then.
+    shutil.rmtree(src / next(p.name for p in src.iterdir() if p.name.endswith("-2")))
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    rerun = [{**row, "sps": 7, "grad_norm": 0.5} for row in rows]
+    (run_dir / "summary.json").write_text(json.dumps({**summary, "wall_time_s": 99.0}))
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rerun))
+    changed = [{**rerun[0], "episode_return": 11}, *rerun[1:]]
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in changed))
+    result = tool("collect.py", src, tmp_path / "dst", "--replace-reproduced", expect_rc=2)
+    assert result.stderr.startswith(f"error: {copy} already holds another copy") and "(or --replace" not in result.stderr
+    assert {path.name: path.read_bytes() for path in copy.iterdir()} == before
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rerun))
+    result = tool("collect.py", src, tmp_path / "dst", "--replace-reproduced")
+    assert "0 completed runs copied into" in result.stdout and "(1 more replaced the copies they reproduce)" in result.stdout
+    with gzip.open(copy / "metrics.jsonl.gz", "rt") as f:
+        assert [json.loads(line) for line in f] == rerun
+    assert read_summary(copy)["wall_time_s"] == 99.0  # the rerun's summary, too
 
 
 @pytest.mark.parametrize(
