@@ -741,6 +741,11 @@ class Run(contextlib.AbstractContextManager):  # its __enter__ returns the Run
         clean = not git.endswith("-dirty") if git else None
         self.code = {"commit": git.removesuffix("-dirty") if git else None, "clean": clean, "python": sys.version.split()[0]}
         self.code["packages"] = {name: installed.get(name) for name in PACKAGES}
+        cpu = None  # and the machine: one seed's floats can differ in their last digits between CPUs and thread counts
+        with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
+        self.code["machine"] = {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+        self.code["machine"]["torch_threads"] = torch.get_num_threads()
         try:
             os.makedirs(args.run_dir or "runs", exist_ok=True)
             if args.run_dir is None:  # a dir of its own, even for two identical commands in one second

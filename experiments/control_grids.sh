@@ -74,9 +74,13 @@ $S --envs LunarLander-v3,CartPole-v1 $OUT --methods frozen --seeds 6-10
 # [-239k, +69k], p 0.24), so seeds 11-20 there, as (c) plans; CartPole and Acrobot are level at 10.
 $S --envs LunarLander-v3 $OUT --methods trac_official --seeds 11-20
 # Issue 58 (2): adam and trac at seeds 1-5 again, now with the plasticity diagnostics in their rows, into a working
-# root; `experiments/reference_runs.py --compare-grids results/control runs/control-diagnostics` must find every old
-# field equal (a reproduction check of the committed runs) before their rows replace the committed ones
-# (`experiments/collect.py runs/control-diagnostics results/control --replace-reproduced`, which checks it again).
+# root; `experiments/reference_runs.py --compare-grids results/control runs/control-diagnostics` checks every old
+# field against the committed runs (a reproduction check). Where all are equal the rows may replace the committed ones
+# (`experiments/collect.py runs/control-diagnostics results/control --replace-reproduced`, which checks it again);
+# adam and trac's committed runs (2026-12-13, summaries without `code`) part from their reruns here at the first
+# update in the seventh significant digit, and the code that made them (9fa3133) gives this machine's floats, not
+# theirs: another machine or thread setting made them. So the reruns go into results/control-diagnostics, a root of
+# their own, and the diagnostics are read there.
 $S $ALL --out runs/control-diagnostics --methods adam,trac --seeds 1-5
 # and Adam at each env's best lr (the page reads its diagnostics beside those of Adam at 0.01 and TRAC)
 .venv/bin/python experiments/aggregate.py results/control --best-setting adam_lr | while read -r env lr; do

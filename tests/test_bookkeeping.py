@@ -68,7 +68,7 @@ def test_the_bookkeeping_block_is_byte_identical_in_every_script():
         assert source.count(BLOCK_START) == 1 and source.count(BLOCK_END) == 1, script
         blocks.append(source[source.index(BLOCK_START) : source.index(BLOCK_END)])
     assert all(block == blocks[0] for block in blocks)
-    assert 200 < len(blocks[0].splitlines()) <= 262  # the whole block (as ruff formats it), not a stub; and short
+    assert 200 < len(blocks[0].splitlines()) <= 266  # the whole block (as ruff formats it), not a stub; and short
 
 
 def test_each_script_reads_top_down_the_algorithm_before_the_bookkeeping():
@@ -390,6 +390,10 @@ def test_summaries_share_their_keys(completed_runs):
     assert code["commit"] == head and isinstance(code["clean"], bool)
     assert code["packages"]["torch"] == torch.__version__ and code["packages"]["gymnasium"]
     assert code["packages"]["trac-optimizer"] == "0.0.2"  # the authors' TRAC, a baseline of the control script
+    # and the machine: the CPU, the vector kernels torch uses on it and its threads (a rerun's floats depend on them)
+    assert set(code["machine"]) == {"cpu", "cpu_capability", "torch_threads"} and code["machine"]["cpu"]  # Linux here
+    assert code["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert code["machine"]["torch_threads"] == 1  # the tests' runs have OMP_NUM_THREADS=1
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
