@@ -221,13 +221,14 @@ def plot_scale(groups: dict, envs: list, methods: list, path: str) -> bool:
 
 def plot_metric(groups: dict, envs: list, methods: list, metric: str, path: str) -> None:
     """A field of the metrics rows per update (dormant_fraction, grad_norm, ...), mean ± SE over the seeds that hold it,
-    not smoothed; a method none of whose runs holds it has no line."""
+    not smoothed; a method none of whose runs holds it has no line, and the legend's n counts the runs that hold it."""
     figure, axes = panels(len(envs), f"{metric} per update, mean ± SE over seeds")
+    curves_of = {key: [metric_values(run, metric) for run in runs] for key, runs in groups.items()}
+    curves_of = {key: [c for c in curves if not np.isnan(c).all()] for key, curves in curves_of.items()}
+    holding = {key: curves for key, curves in curves_of.items() if curves}  # {(env, method): its curves that hold it}
     for ax, env in zip(axes, envs):
-        for method in [m for m in methods if (env, m) in groups]:
-            curves = [metric_values(run, metric) for run in groups[(env, method)]]
-            if all(np.isnan(curve).all() for curve in curves):
-                continue
+        for method in [m for m in methods if (env, m) in holding]:
+            curves = holding[(env, method)]
             mean, se = mean_and_se(curves)  # NaN where no seed holds it
             updates = np.arange(1, len(mean) + 1)
             colour = method_colour(method, methods)
@@ -236,7 +237,7 @@ def plot_metric(groups: dict, envs: list, methods: list, metric: str, path: str)
         if ax.lines:
             draw_task_boundaries(ax, groups, env, methods)
         ax.set(title=env, xlabel="update", ylabel=metric)
-    save_with_legend(figure, axes, envs, methods, groups, path)
+    save_with_legend(figure, axes, envs, methods, holding, path)
     plt.close(figure)
 
 

@@ -1794,3 +1794,12 @@ def test_metric_reads_any_numeric_field_of_the_rows_and_names_those_there_are_wh
     assert lines["trac"].tolist() == [2.0] * 6
     refused = tool("plot.py", runs, "--metric", "grad_norm", "--bars", "cumulative", expect_rc=2)
     assert refused.stderr == "error: --metric draws a field per update; it cannot go with --bars\n"
+    # A run that does not log the field (made before the diagnostics) adds nothing to its line, nor to the legend's n.
+    write_run(runs, "CartPole-v1", ADAM, 3, [10] * 6)
+    figures.clear()
+    loaded = aggregate.load_runs([str(runs)])
+    plot.plot_metric(aggregate.group_runs(loaded), ["CartPole-v1"], ["adam"], "dormant_fraction_policy", str(tmp_path / "d"))
+    (figure,) = figures
+    assert [text.get_text() for text in figure.legends[0].get_texts()] == ["adam (n=2)"]  # seeds 1 and 2; 3 runs in all
+    (line,) = [line for line in figure.axes[0].get_lines() if line.get_label() == "adam"]
+    assert line.get_ydata().tolist() == pytest.approx([0.15] * 3 + [0.45] * 3)  # seeds 1 and 2's mean
