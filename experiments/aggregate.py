@@ -676,11 +676,11 @@ def metric_means_by_seed(groups: dict, metric: str, updates: tuple = None) -> di
     return by_seed
 
 
-def metric_table(runs: list, groups: dict, methods: list, metric: str, updates: tuple = None) -> str:
+def metric_table(runs: list, by_seed: dict, methods: list, metric: str, updates: tuple = None) -> str:
     """One row per env: each run's mean of the field `metric` over its updates that hold it (those from updates[0] to
-    updates[1] only, if given), then mean ± standard error over those runs (– where no run of the method holds it)."""
+    updates[1] only, if given: metric_means_by_seed's by_seed), then mean ± standard error over those runs (– where no
+    run of the method holds it)."""
     rows, (first, last) = [], updates or (1, None)
-    by_seed = metric_means_by_seed(groups, metric, updates)
     for env in ordered_envs(runs):
         row = [env]
         for method in methods:
@@ -949,10 +949,10 @@ def main() -> None:
     if args.scale_clips:
         print("\n" + scale_clips_table(runs, groups, methods))
     for metric in dict.fromkeys(args.metric):
-        print("\n" + metric_table(runs, groups, methods, metric, updates))
+        by_seed = metric_means_by_seed(groups, metric, updates)
+        print("\n" + metric_table(runs, by_seed, methods, metric, updates))
         if args.difference:
             window = "" if updates is None else f" over updates {updates[0]}-{updates[1]}"
-            by_seed = metric_means_by_seed(groups, metric, updates)
             what = f"difference of the runs' mean {metric}{window}"
             table = difference_table(runs, groups, methods, 1, args.decimals, args.ours, args.holm, by_seed, what)
             print("\n" + table)

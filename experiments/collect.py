@@ -58,23 +58,19 @@ def plan(src_dir: str, dst_dir: str, replace_reproduced: bool = False) -> tuple:
         if "--run-dir" in flags:
             flags[flags.index("--run-dir") + 1] = dst_dir
         files["sweep_command.json"] = json.dumps({"command": ["python", os.path.basename(command[1]), *flags]}).encode()
-    found = [
-        read_bytes(os.path.join(dst_dir, name))
-        for name in ("summary.json", "metrics.jsonl.gz", "metrics.jsonl", "checkpoint.pt", "sweep_command.json")
-    ]
-    if [read_bytes(os.path.join(dst_dir, name)) for name in files] == list(files.values()):
+    names = ("summary.json", "metrics.jsonl.gz", "metrics.jsonl", "checkpoint.pt", "sweep_command.json")
+    found = {name: read_bytes(os.path.join(dst_dir, name)) for name in names}
+    if all(found[name] == data for name, data in files.items()):
         return "unchanged", files
-    if not any(data is not None for data in found):
+    if all(data is None for data in found.values()):
         return "copy", files
-    old_metrics = os.path.join(dst_dir, "metrics.jsonl.gz")
-    if replace_reproduced and found[2] is None and found[3] is None and os.path.isfile(old_metrics):
+    collected = found["metrics.jsonl.gz"] is not None and found["metrics.jsonl"] is None and found["checkpoint.pt"] is None
+    if replace_reproduced and collected:
         try:
-            old_rows = read_metrics(old_metrics)
-        except RunFileError:  # a damaged copy is not one this run reproduces
-            old_rows = None
-        with open(metrics) as f:
-            if old_rows is not None and reproduces(old_rows, [json.loads(line) for line in f]):
+            if reproduces(read_metrics(os.path.join(dst_dir, "metrics.jsonl.gz")), read_metrics(metrics)):
                 return "reproduced", files
+        except RunFileError:  # a damaged copy is not one this run reproduces
+            pass
     return "different", files
 
 

@@ -223,9 +223,11 @@ def plot_metric(groups: dict, envs: list, methods: list, metric: str, path: str)
     """A field of the metrics rows per update (dormant_fraction, grad_norm, ...), mean ± SE over the seeds that hold it,
     not smoothed; a method none of whose runs holds it has no line, and the legend's n counts the runs that hold it."""
     figure, axes = panels(len(envs), f"{metric} per update, mean ± SE over seeds")
-    curves_of = {key: [metric_values(run, metric) for run in runs] for key, runs in groups.items()}
-    curves_of = {key: [c for c in curves if not np.isnan(c).all()] for key, curves in curves_of.items()}
-    holding = {key: curves for key, curves in curves_of.items() if curves}  # {(env, method): its curves that hold it}
+    holding = {}  # {(env, method): the curves of its runs that hold the field}
+    for key, runs in groups.items():
+        curves = [curve for curve in (metric_values(run, metric) for run in runs) if not np.isnan(curve).all()]
+        if curves:
+            holding[key] = curves
     for ax, env in zip(axes, envs):
         for method in [m for m in methods if (env, m) in holding]:
             curves = holding[(env, method)]
