@@ -676,6 +676,22 @@ def metric_means_by_seed(groups: dict, metric: str, updates: tuple = None) -> di
     return by_seed
 
 
+def metric_cell(means: list) -> str:
+    """A field's run means as a cell: their mean ± standard error (4 and 2 significant digits) and how many; – if none."""
+    if not means:
+        return "–"
+    mean, se = mean_se(means)
+    return f"{mean:.4g}" + ("" if math.isnan(se) else f" ± {se:.2g}") + f" ({len(means)})"
+
+
+def parse_updates(text: str, flag: str = "--updates") -> tuple:
+    """'FIRST-LAST' as (FIRST, LAST), 1 <= FIRST <= LAST; refuses anything else in one line naming the flag."""
+    first, _, last = text.partition("-")
+    if not (first.isdigit() and last.isdigit() and 1 <= int(first) <= int(last)):
+        fail(f"{flag} {text!r}: write two update numbers FIRST-LAST with 1 <= FIRST <= LAST, e.g. 1-200")
+    return int(first), int(last)
+
+
 def metric_table(runs: list, by_seed: dict, methods: list, metric: str, updates: tuple = None) -> str:
     """One row per env: each run's mean of the field `metric` over its updates that hold it (those from updates[0] to
     updates[1] only, if given: metric_means_by_seed's by_seed), then mean ± standard error over those runs (– where no
@@ -684,12 +700,7 @@ def metric_table(runs: list, by_seed: dict, methods: list, metric: str, updates:
     for env in ordered_envs(runs):
         row = [env]
         for method in methods:
-            means = list(by_seed.get((env, method), {}).values())
-            if not means:
-                row.append("–")
-                continue
-            mean, se = mean_se(means)
-            row.append(f"{mean:.4g}" + ("" if math.isnan(se) else f" ± {se:.2g}") + f" ({len(means)})")
+            row.append(metric_cell(list(by_seed.get((env, method), {}).values())))
         rows.append(row)
     window = "" if updates is None else f" {first}-{last}"
     return "\n".join(
@@ -906,12 +917,9 @@ def main() -> None:
     args = parser.parse_args()
     updates = None
     if args.updates is not None:
-        first, _, last = args.updates.partition("-")
-        if not (first.isdigit() and last.isdigit() and 1 <= int(first) <= int(last)):
-            fail(f"--updates {args.updates!r}: write two update numbers FIRST-LAST with 1 <= FIRST <= LAST, e.g. 1-200")
+        updates = parse_updates(args.updates)
         if not args.metric:
             fail("--updates picks the updates that --metric averages: add --metric")
-        updates = (int(first), int(last))
     if args.holm and not args.difference:
         fail("--holm adjusts the p-values of --difference's table: add --difference")
     if not args.scale > 0:
