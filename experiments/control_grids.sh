@@ -77,10 +77,11 @@ $S --envs LunarLander-v3 $OUT --methods trac_official --seeds 11-20
 # root; `experiments/reference_runs.py --compare-grids results/control runs/control-diagnostics` checks every old
 # field against the committed runs (a reproduction check). Where all are equal the rows may replace the committed ones
 # (`experiments/collect.py runs/control-diagnostics results/control --replace-reproduced`, which checks it again);
-# adam and trac's committed runs (2026-12-13, summaries without `code`) part from their reruns here at the first
-# update in the seventh significant digit, and the code that made them (9fa3133) gives this machine's floats, not
-# theirs: another machine or thread setting made them. So the reruns go into results/control-diagnostics, a root of
-# their own, and the diagnostics are read there.
+# 18 of the 45 reruns are (the 15 best-lr Adam runs and 3 Acrobot ones); 27 adam and trac runs (all those committed
+# 2026-12-13 and Acrobot's TRAC seed 4, summaries without `code`) part from their reruns here at the first update in
+# the seventh significant digit, and the code that made them (9fa3133) gives this machine's floats, not theirs:
+# another machine or thread setting made them. So the reruns go into results/control-diagnostics, a root of their
+# own, and the diagnostics are read there.
 $S $ALL --out runs/control-diagnostics --methods adam,trac --seeds 1-5
 # and Adam at each env's best lr (the page reads its diagnostics beside those of Adam at 0.01 and TRAC)
 .venv/bin/python experiments/aggregate.py results/control --best-setting adam_lr | while read -r env lr; do
