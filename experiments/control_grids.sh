@@ -1,10 +1,11 @@
 #!/bin/bash
 # Every Gym Control grid behind the README's results (issue 16, then issue 31's), in priority order, into
 # results/control (the gravity shift into results/control-gravity, the held-out lr check into
-# results/control-heldout). Run from the repo root after the README's install; rerunning it skips the
+# results/control-heldout, the diagnostics reruns into runs/control-diagnostics, MountainCar into
+# results/control-mountaincar). Run from the repo root after the README's install; rerunning it skips the
 # completed runs and resumes interrupted ones, so it carries the grids across interruptions. Two runs
 # at a time: about a day of this 2-core machine. Then: .venv/bin/python experiments/collect.py
-# results/control results/control, and the same for the other two roots (gzips the metrics for
+# results/control results/control, and the same for the other roots (gzips the metrics for
 # committing; the working files are ignored by git).
 set -u
 cd "$(dirname "$0")/.."
@@ -93,9 +94,11 @@ done
 $S --envs LunarLander-v3 $OUT --methods trac_sigma,trac_erfi32,trac_recover --seeds 1-20
 # Issue 56 (3): C-CHAIN's Control failure of TRAC, MountainCar-v0 on the paper's protocol (episodes capped at 400
 # steps, the reference code's cap and this script's default: -400 is the floor), L2-init at the sweep's default
-# lambda 1 (not tuned on MountainCar); then Adam and L2-init at C-CHAIN's lr 1e-3 at seeds 1-10 (Adam's seeds 1-5 at
-# 1e-3 ran above), L2-init at each env's lambda from above.
-$S --envs MountainCar-v0 $OUT --methods adam,trac,trac_official,mechanic,l2init,frozen --seeds 1-5
+# lambda 1 (not tuned on MountainCar), into a root of its own (results/control-mountaincar: the tables read from
+# results/control keep their three envs); then Adam and L2-init at C-CHAIN's lr 1e-3 at seeds 1-10 (Adam's seeds 1-5
+# at 1e-3 ran above), L2-init at each env's lambda from above.
+$S --envs MountainCar-v0 --out results/control-mountaincar --methods adam,trac,trac_official,mechanic,l2init,frozen \
+    --seeds 1-5
 $S $ALL $OUT --methods adam_lr --learning-rate 0.001 --seeds 6-10
 $S --envs CartPole-v1 $OUT --methods l2init_cchain --l2-init-coef 0.001 --seeds 1-10
 $S --envs LunarLander-v3 $OUT --methods l2init_cchain --l2-init-coef 50 --seeds 1-10
