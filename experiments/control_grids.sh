@@ -2,7 +2,9 @@
 # Every Gym Control grid behind the README's results (issue 16, then issue 31's), in priority order, into
 # results/control (the gravity shift into results/control-gravity, the held-out lr check into
 # results/control-heldout, the diagnostics reruns into runs/control-diagnostics, MountainCar into
-# results/control-mountaincar). Run from the repo root after the README's install; rerunning it skips the
+# results/control-mountaincar, issue 56's lr-1e-3 runs into results/control-cchain and its departures into
+# results/control-departures: roots of their own, so the tables read from results/control keep their methods and
+# Holm families). Run from the repo root after the README's install; rerunning it skips the
 # completed runs and resumes interrupted ones, so it carries the grids across interruptions. Two runs
 # at a time: about a day of this 2-core machine. Then: .venv/bin/python experiments/collect.py
 # results/control results/control, and the same for the other roots (gzips the metrics for
@@ -91,7 +93,9 @@ done
 # Issue 56 (1): which of the authors' three departures moves ours to their outcome on LunarLander, seeds 1-20 as the
 # package has: the sigma start alone, the float32 erfi alone, the recovered base iterate (it needs the sigma start:
 # from sigma 0 it stays at 0), then all three (a check: ours with the three matches the package's S to 1e-3).
-$S --envs LunarLander-v3 $OUT --methods trac_sigma,trac_erfi32,trac_recover --seeds 1-20
+DEP="--envs LunarLander-v3 --out results/control-departures --methods trac_sigma,trac_erfi32,trac_recover,trac_departures"
+$S $DEP --seeds 1-5
+$S $DEP --seeds 6-20
 # Issue 56 (3): C-CHAIN's Control failure of TRAC, MountainCar-v0 on the paper's protocol (episodes capped at 400
 # steps, the reference code's cap and this script's default: -400 is the floor), L2-init at the sweep's default
 # lambda 1 (not tuned on MountainCar), into a root of its own (results/control-mountaincar: the tables read from
@@ -99,8 +103,10 @@ $S --envs LunarLander-v3 $OUT --methods trac_sigma,trac_erfi32,trac_recover --se
 # at 1e-3 ran above), L2-init at each env's lambda from above.
 $S --envs MountainCar-v0 --out results/control-mountaincar --methods adam,trac,trac_official,mechanic,l2init,frozen \
     --seeds 1-5
-$S $ALL $OUT --methods adam_lr --learning-rate 0.001 --seeds 6-10
-$S --envs CartPole-v1 $OUT --methods l2init_cchain --l2-init-coef 0.001 --seeds 1-10
-$S --envs LunarLander-v3 $OUT --methods l2init_cchain --l2-init-coef 50 --seeds 1-10
-$S --envs Acrobot-v1 $OUT --methods l2init_cchain --l2-init-coef 0.01 --seeds 1-10
-$S --envs LunarLander-v3 $OUT --methods trac_departures --seeds 1-20
+CC="--out results/control-cchain"
+for seeds in 1-5 6-10; do
+    $S --envs CartPole-v1 $CC --methods l2init_cchain --l2-init-coef 0.001 --seeds $seeds
+    $S --envs LunarLander-v3 $CC --methods l2init_cchain --l2-init-coef 50 --seeds $seeds
+    $S --envs Acrobot-v1 $CC --methods l2init_cchain --l2-init-coef 0.01 --seeds $seeds
+done
+$S $ALL $CC --methods adam_lr --learning-rate 0.001 --seeds 6-10
